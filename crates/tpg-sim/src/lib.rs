@@ -31,6 +31,7 @@
 //! ```
 
 pub mod cylinder;
+pub mod fitted;
 pub mod lab;
 /// The MCU emulator: protocol-speaking core, sessions with fault injection, in-process driver.
 pub mod mcu;
@@ -41,6 +42,7 @@ pub mod sensors;
 pub mod valve;
 
 pub use cylinder::{CylinderParams, LoadParams, PistonParams};
+pub use fitted::{FitKey, FittedError, FittedPlant};
 pub use plant::{FingerPlant, GasParams, MassLedger, PlantParams, PlantState, ValveFlows};
 pub use sensors::{RawFeedback, SensorParams, SimFinger};
 pub use valve::{OpeningCurve, PortWiring, ValveParams};
