@@ -24,6 +24,12 @@ cargo bench --no-run
 disk
 echo "== cargo test"
 cargo test --all-targets
+# --- release-only tests ----------------------------------------------------------------------------
+# Tests too slow unoptimised skip themselves in debug builds (`cfg_attr(debug_assertions, ignore)`,
+# saying so) and run here: the fitter's tolerance test on three hidden plants.
+echo "== release-only tests: cargo test --release -p tpg-sim --test fit"
+cargo test --release -p tpg-sim --test fit
+# --- end release-only tests ------------------------------------------------------------------------
 echo "== cargo test --doc"
 cargo test --doc
 disk

@@ -5,6 +5,8 @@
 //!   (on the preset's plant ensemble, `[tune.ensemble]`);
 //! * `tpg-sim robustness --preset NAME --plants N [--seed S]`: every controller on N plants drawn
 //!   with a seed the tuner did not use;
+//! * `tpg-sim fit --record FILE --out plant.toml [--finger N]`: fit the simulator's plant to an
+//!   identification record (docs/lab.md, "Fitting");
 //! * `tpg-sim serve --serial-pty PATH | --can IFACE`: the MCU emulator (docs/protocol.md).
 
 use std::path::PathBuf;
@@ -12,6 +14,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use clap::{Parser, Subcommand, ValueEnum};
 use tpgd::control::ControllerKind;
+use tpgd::sim::fit::{self, FitOptions};
 use tpgd::sim::lab::robustness::{self, RobustnessOptions};
 use tpgd::sim::lab::tune;
 use tpgd::sim::lab::{self, ExperimentOptions, Preset};
@@ -102,6 +105,40 @@ enum Command {
         #[arg(long)]
         no_plots: bool,
     },
+    /// Fit the simulator's plant parameters for one finger to a recording (an identification
+    /// record, `tpgctl identify`): write plant.toml and a plot of recorded vs replayed.
+    Fit {
+        /// The recording (CSV in the sample schema, docs/recording.md).
+        #[arg(long)]
+        record: PathBuf,
+        /// The fitted plant (plant.toml).
+        #[arg(long, default_value = "plant.toml")]
+        out: PathBuf,
+        /// The finger to fit (default: the record's only finger).
+        #[arg(long)]
+        finger: Option<usize>,
+        /// The plot (default: --out with .png).
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Nelder–Mead starts, run in parallel.
+        #[arg(long, default_value_t = FitOptions::default().starts)]
+        starts: usize,
+        /// Nelder–Mead iterations per start.
+        #[arg(long, default_value_t = FitOptions::default().iterations)]
+        iterations: u64,
+        /// Levenberg–Marquardt iterations of the polish.
+        #[arg(long, default_value_t = FitOptions::default().polish_iterations)]
+        polish_iterations: usize,
+        /// Replay windows used in the search (evenly spread; all are replayed for the report).
+        #[arg(long, default_value_t = FitOptions::default().search_windows)]
+        search_windows: usize,
+        /// Replay window length, s.
+        #[arg(long, default_value_t = FitOptions::default().window_s)]
+        window_s: f64,
+        /// Seed of the perturbed starts.
+        #[arg(long, default_value_t = FitOptions::default().seed)]
+        seed: u64,
+    },
     /// Tune every entry of one controller kind in a preset; print (and write) the TOML snippet.
     Tune {
         /// Preset name or path.
@@ -173,6 +210,34 @@ fn main() -> anyhow::Result<()> {
                 },
             };
             robustness::robustness_cli(&path, &out, &options, !no_plots)?;
+        }
+        Command::Fit {
+            record,
+            out,
+            finger,
+            plot,
+            starts,
+            iterations,
+            polish_iterations,
+            search_windows,
+            window_s,
+            seed,
+        } => {
+            let options = FitOptions {
+                finger,
+                starts,
+                iterations,
+                polish_iterations,
+                search_windows,
+                window_s,
+                seed,
+                ..FitOptions::default()
+            };
+            let plot_path = plot.unwrap_or_else(|| out.with_extension("png"));
+            let report = fit::fit_cli(&record, &out, Some(&plot_path), &options)
+                .context("tpg-sim fit")?;
+            println!("{}", report.table());
+            println!("wrote {} and {}", out.display(), plot_path.display());
         }
         Command::Tune {
             preset,

@@ -31,6 +31,7 @@
 //! ```
 
 pub mod cylinder;
+pub mod fit;
 pub mod fitted;
 pub mod lab;
 /// The MCU emulator: protocol-speaking core, sessions with fault injection, in-process driver.

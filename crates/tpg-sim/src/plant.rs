@@ -566,6 +566,35 @@ impl FingerPlant {
         Ok(())
     }
 
+    /// Sets the piston velocity (mm/s) without touching the rest of the state: after
+    /// [`FingerPlant::set_rest_state`], it starts a replay from a recorded moving state (the
+    /// fitter's multiple shooting, `fit.rs`). Errors if it is not finite.
+    pub fn set_velocity_mm_s(&mut self, v_mm_s: f64) -> Result<(), SimError> {
+        SimError::check("initial.velocity_mm_s", v_mm_s, true, "a finite velocity")?;
+        self.y[V] = v_mm_s * 1e-3;
+        self.stuck = v_mm_s.abs() * 1e-3 < self.cyl.stick_band;
+        Ok(())
+    }
+
+    /// Sets position (mm), velocity (mm/s) and both chamber pressures (Pa absolute) and keeps the
+    /// spool where it is: the fitter replays the recorded setpoints for a few periods first so
+    /// that the spool (80 Hz, not measured) is where those setpoints put it, then starts the
+    /// window from the recorded state. Errors name the value out of range, as
+    /// [`FingerPlant::set_rest_state`] does; time and counters are left alone.
+    pub fn set_motion_state(
+        &mut self,
+        x_mm: f64,
+        v_mm_s: f64,
+        p1_pa: f64,
+        p2_pa: f64,
+    ) -> Result<(), SimError> {
+        let spool = self.spool;
+        let valve_v = self.valve_v;
+        self.set_rest_state(x_mm, p1_pa, p2_pa, valve_v)?;
+        self.spool = spool;
+        self.set_velocity_mm_s(v_mm_s)
+    }
+
     /// Places the piston at rest at `x_mm` with the spool settled at `valve_v` and each chamber
     /// at the pressure where its supply and exhaust edges balance (the piston held: see
     /// [`FingerPlant::equilibrium_pressures_pa`]).
