@@ -236,7 +236,10 @@ impl Series {
             ));
         }
         for (column, f) in [
-            ("t_s", (|r: &SampleRecord| r.t_s) as fn(&SampleRecord) -> f64),
+            (
+                "t_s",
+                (|r: &SampleRecord| r.t_s) as fn(&SampleRecord) -> f64,
+            ),
             ("valve_v", |r| r.valve_v),
             ("position_mm", |r| r.position_mm),
             ("pa_kpa", |r| r.pa_kpa),
@@ -383,7 +386,8 @@ impl Problem<'_> {
             plant.params().pressure_floor_kpa * 1e3,
             plant.params().pressure_ceiling_kpa * 1e3,
         );
-        let p_abs = |meas: f64, rate: f64| (atm + 1e3 * (meas + tau_s * rate)).clamp(floor, ceiling);
+        let p_abs =
+            |meas: f64, rate: f64| (atm + 1e3 * (meas + tau_s * rate)).clamp(floor, ceiling);
         let (x0, p1, p2) = (
             w.x0_mm.clamp(0.0, stroke),
             p_abs(w.pa0_kpa, w.dpa_kpa_s),
@@ -393,7 +397,10 @@ impl Problem<'_> {
         // (the spool settles within ~11 ms: ζ = 0.7 at 80 Hz) from the recorded state, then
         // restart the piston and chambers from it with the spool where those setpoints put it.
         let pre = w.k0 - SPOOL_PREROLL;
-        if plant.set_rest_state(x0, p1, p2, s.valve_v[pre - 1]).is_err() {
+        if plant
+            .set_rest_state(x0, p1, p2, s.valve_v[pre - 1])
+            .is_err()
+        {
             return false;
         }
         for k in pre..w.k0 {
@@ -526,13 +533,19 @@ fn encode(plant: &PlantParams, sensors: &SensorParams) -> Vec<f64> {
 }
 
 /// The plant and sensors of θ: `base` with each key set (clipped to its range).
-fn decode(theta: &[f64], base: &PlantParams, sensors: &SensorParams) -> (PlantParams, SensorParams) {
+fn decode(
+    theta: &[f64],
+    base: &PlantParams,
+    sensors: &SensorParams,
+) -> (PlantParams, SensorParams) {
     let mut p = base.clone();
     let mut s = sensors.clone();
     let value = |i: usize, k: FitKey, fc: f64| match transform(k) {
         Transform::Log { shift } => theta[i].clamp(-700.0, 700.0).exp() - shift,
         Transform::Linear { scale } => theta[i] * scale,
-        Transform::StaticRatio => fc * (1.0 + (theta[i].clamp(-700.0, 700.0).exp() - 0.01).max(0.0)),
+        Transform::StaticRatio => {
+            fc * (1.0 + (theta[i].clamp(-700.0, 700.0).exp() - 0.01).max(0.0))
+        }
     };
     // Coulomb before static: static is relative to it.
     let ic = FitKey::ALL
@@ -659,8 +672,7 @@ fn levenberg_marquardt(
                 let mut t = theta.clone();
                 t[j] += h;
                 let rj = flat_residuals(problem, &t, windows)?;
-                (rj.len() == r.len())
-                    .then(|| rj.iter().zip(&r).map(|(a, b)| (a - b) / h).collect())
+                (rj.len() == r.len()).then(|| rj.iter().zip(&r).map(|(a, b)| (a - b) / h).collect())
             })
             .collect();
         if cols.iter().any(Option::is_none) {
@@ -968,7 +980,10 @@ fn pick_finger(
     let list = if have.is_empty() {
         "none (no row has a finger column)".to_string()
     } else {
-        have.iter().map(usize::to_string).collect::<Vec<_>>().join(", ")
+        have.iter()
+            .map(usize::to_string)
+            .collect::<Vec<_>>()
+            .join(", ")
     };
     let err = |reason: String| FitError::Finger {
         path: path.to_path_buf(),
@@ -1013,7 +1028,14 @@ fn replay_all(
             let mut p = proto.clone();
             let mut t = Trace::default();
             let mut r = Vec::new();
-            problem.replay(&mut p, keep, tau_s, &problem.windows[i], Some(&mut t), &mut r);
+            problem.replay(
+                &mut p,
+                keep,
+                tau_s,
+                &problem.windows[i],
+                Some(&mut t),
+                &mut r,
+            );
             t
         })
         .collect();
@@ -1071,7 +1093,7 @@ fn uncertainty(problem: &Problem<'_>, theta: &[f64], windows: &[usize]) -> Vec<f
         for i in 0..rw.len() {
             for p in 0..n {
                 g[p] += cols[p][w][i] * rw[i];
-                for q in p..n {
+                for q in 0..n {
                     a[p][q] += cols[p][w][i] * cols[q][w][i];
                 }
             }
@@ -1080,11 +1102,6 @@ fn uncertainty(problem: &Problem<'_>, theta: &[f64], windows: &[usize]) -> Vec<f
             for q in 0..n {
                 b[p][q] += g[p] * g[q];
             }
-        }
-    }
-    for p in 0..n {
-        for q in 0..p {
-            a[p][q] = a[q][p];
         }
     }
     let Some(ai) = invert(&a) else {
@@ -1138,13 +1155,12 @@ fn invert(a: &[Vec<f64>]) -> Option<Vec<Vec<f64>>> {
         for v in m[c].iter_mut() {
             *v /= d;
         }
-        for r in 0..n {
-            if r != c {
-                let f = m[r][c];
-                if f != 0.0 {
-                    for j in 0..2 * n {
-                        m[r][j] -= f * m[c][j];
-                    }
+        let pivot = m[c].clone();
+        for (r, row) in m.iter_mut().enumerate() {
+            let f = row[c];
+            if r != c && f != 0.0 {
+                for (x, y) in row.iter_mut().zip(&pivot) {
+                    *x -= f * y;
                 }
             }
         }
@@ -1201,7 +1217,11 @@ fn plot_traces(path: &Path, title: &str, traces: &[Trace]) -> Result<(), String>
     let t0 = ts.clone().fold(f64::INFINITY, f64::min);
     let t1 = ts.fold(f64::NEG_INFINITY, f64::max).max(t0 + 1e-3);
     let span = |f: &dyn Fn(&Trace) -> Vec<f64>| {
-        let v: Vec<f64> = traces.iter().flat_map(f).filter(|v| v.is_finite()).collect();
+        let v: Vec<f64> = traces
+            .iter()
+            .flat_map(f)
+            .filter(|v| v.is_finite())
+            .collect();
         let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
         let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let pad = ((hi - lo) * 0.05).max(1e-3);
@@ -1214,7 +1234,14 @@ fn plot_traces(path: &Path, title: &str, traces: &[Trace]) -> Result<(), String>
         .map_err(|e| e.to_string())?;
     let panels = root.split_evenly((2, 1));
     type Pick = fn(&Trace) -> &Vec<f64>;
-    let sets: [(&str, &str, (f64, f64), Vec<(Pick, Pick, RGBColor)>); 2] = [
+    /// Caption, unit, y range, and (recorded, simulated, colour) per line.
+    type Panel = (
+        &'static str,
+        &'static str,
+        (f64, f64),
+        Vec<(Pick, Pick, RGBColor)>,
+    );
+    let sets: [Panel; 2] = [
         (
             "position: recorded (black), replayed per window (red)",
             "mm",
@@ -1255,7 +1282,11 @@ fn plot_traces(path: &Path, title: &str, traces: &[Trace]) -> Result<(), String>
             .draw()
             .map_err(|e| e.to_string())?;
         for (rec, sim, colour) in lines {
-            let rec_colour = if unit == "mm" { BLACK.mix(0.8) } else { BLACK.mix(0.35) };
+            let rec_colour = if unit == "mm" {
+                BLACK.mix(0.8)
+            } else {
+                BLACK.mix(0.35)
+            };
             for t in traces {
                 chart
                     .draw_series(LineSeries::new(
@@ -1290,11 +1321,12 @@ pub fn fit_cli(
         path: record.to_path_buf(),
         message: e.to_string(),
     })?;
-    let records =
-        crate::record::read_csv(std::io::BufReader::new(file)).map_err(|source| FitError::Record {
+    let records = crate::record::read_csv(std::io::BufReader::new(file)).map_err(|source| {
+        FitError::Record {
             path: record.to_path_buf(),
             source,
-        })?;
+        }
+    })?;
     let name = record.display().to_string();
     let report = fit_records(&records, record, &name, opts)?;
     report.fitted.save(out)?;
@@ -1321,7 +1353,11 @@ mod tests {
         let (q, t) = decode(&theta, &PlantParams::default(), &s);
         for k in FitKey::ALL {
             let (a, b) = (k.get(&p, &s), k.get(&q, &t));
-            assert!((a - b).abs() <= 1e-9 * a.abs().max(1.0), "{}: {a} vs {b}", k.key());
+            assert!(
+                (a - b).abs() <= 1e-9 * a.abs().max(1.0),
+                "{}: {a} vs {b}",
+                k.key()
+            );
         }
     }
 
@@ -1333,9 +1369,9 @@ mod tests {
             vec![0.5, 0.2, 2.0],
         ];
         let ai = invert(&a).unwrap();
-        for i in 0..3 {
+        for (i, row) in a.iter().enumerate() {
             for j in 0..3 {
-                let v: f64 = (0..3).map(|k| a[i][k] * ai[k][j]).sum();
+                let v: f64 = row.iter().zip(&ai).map(|(x, r)| x * r[j]).sum();
                 assert!((v - f64::from(u8::from(i == j))).abs() < 1e-9);
             }
         }
