@@ -4,6 +4,8 @@
 //! tokio service side and the daemon's start-up wiring, over the lower crates, which it
 //! re-exports under their layer names.
 
+/// Commissioning: sensor and valve checks (`tpgctl check`), and the wizard built on them.
+pub mod commission;
 /// The TOML configuration schema, its validation and the reload diff.
 pub mod config;
 /// Start-up and shutdown of the daemon: RT thread, service runtime, systemd, extension points.

@@ -46,7 +46,9 @@ pub struct GasParams {
     pub temperature_k: f64,
     /// Atmospheric pressure (exhaust and the outer rod face), kPa absolute. 101.3 \[L\].
     pub atm_kpa: f64,
-    /// Supply pressure, kPa gauge: an ideal 6 bar source (AirTAC SR200 regulator) \[A\].
+    /// Supply pressure, kPa gauge: an ideal 6 bar source (AirTAC SR200 regulator) \[A\]. 0 is
+    /// the supply shut off (the valve's supply port at atmosphere: nothing moves), the fault the
+    /// commissioning checks must name.
     pub supply_gauge_kpa: f64,
 }
 
@@ -168,8 +170,8 @@ impl PlantParams {
         SimError::check(
             "gas.supply_gauge_kpa",
             g.supply_gauge_kpa,
-            g.supply_gauge_kpa > 0.0 && g.supply_gauge_kpa <= 1000.0,
-            "0 < supply ≤ 1000 kPa gauge (MPYE-5: 0–10 bar)",
+            g.supply_gauge_kpa >= 0.0 && g.supply_gauge_kpa <= 1000.0,
+            "0 ≤ supply ≤ 1000 kPa gauge (MPYE-5: 0–10 bar; 0 = supply shut off)",
         )?;
         SimError::check(
             "pressure_floor_kpa",

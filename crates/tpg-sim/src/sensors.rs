@@ -38,6 +38,11 @@ pub struct SensorParams {
     pub pressure_rise_ms: f64,
     /// Ticks between the MCU's sample and the host seeing it, 0–8. 1 (docs/architecture.md).
     pub delay_ticks: u32,
+    /// The two chamber sensors' cables swapped at the MCU: channel A carries the rod-side
+    /// (chamber B) sensor and channel B the cap side. false. A wiring fault for the
+    /// commissioning checks; the calibration cannot express it (swapping two equal
+    /// `pressure_a` / `pressure_b` tables changes nothing).
+    pub swap_pressure_channels: bool,
 }
 
 impl Default for SensorParams {
@@ -48,6 +53,7 @@ impl Default for SensorParams {
             pressure_offset_b_kpa: 0.0,
             pressure_rise_ms: 3.0,
             delay_ticks: 1,
+            swap_pressure_channels: false,
         }
     }
 }
@@ -127,6 +133,7 @@ pub struct SimFinger {
     head: usize,
     delay: usize,
     last_code: DacCode,
+    swap_channels: bool,
 }
 
 impl SimFinger {
@@ -159,6 +166,7 @@ impl SimFinger {
             head: 0,
             delay: sensors.delay_ticks as usize,
             last_code: centre,
+            swap_channels: sensors.swap_pressure_channels,
         };
         finger.restart();
         Ok(finger)
@@ -222,6 +230,8 @@ impl SimFinger {
         }
         let pa = self.filtered_kpa[0] + self.offset_kpa[0] + noise[0];
         let pb = self.filtered_kpa[1] + self.offset_kpa[1] + noise[1];
+        // Swapped cables: each sensor (with its own offset) lands on the other channel.
+        let (pa, pb) = if self.swap_channels { (pb, pa) } else { (pa, pb) };
         RawFeedback {
             encoder_count: self.cal.counts_from_mm(self.plant.position_mm()),
             pa_code: self.cal.pressure_a().code(pa),
@@ -283,6 +293,64 @@ mod tests {
             }
             assert!(truth[60] > truth[0] + 10, "the piston moved");
         }
+    }
+
+    #[test]
+    fn swapped_channels_carry_the_other_chambers_reading() {
+        let quiet = SensorParams {
+            pressure_noise_kpa: 0.0,
+            pressure_rise_ms: 0.0,
+            pressure_offset_a_kpa: 7.0,
+            ..Default::default()
+        };
+        let swapped = SensorParams {
+            swap_pressure_channels: true,
+            ..quiet.clone()
+        };
+        let cal = CalibrationParams::default();
+        let run = |s: &SensorParams| {
+            let mut f = SimFinger::new(&PlantParams::default(), s, &cal, 1).unwrap();
+            f.set_position_mm(30.0).unwrap();
+            // Extending: the cap side fills, the rod side vents.
+            let code = f.calibration().dac_from_volts(7.0);
+            let mut fb = f.tick(code);
+            for _ in 0..30 {
+                fb = f.tick(code);
+            }
+            let c = f.calibration().clone();
+            (c.pa_kpa(fb.pa_code), c.pb_kpa(fb.pb_code))
+        };
+        let (a, b) = run(&quiet);
+        let (sa, sb) = run(&swapped);
+        assert!(a > b + 100.0, "cap side fills: {a} {b}");
+        // The same physics, channels exchanged (the offset travels with its sensor).
+        assert_eq!((sa, sb), (b, a));
+    }
+
+    #[test]
+    fn a_shut_off_supply_is_valid_and_moves_nothing() {
+        let mut p = PlantParams::default();
+        p.gas.supply_gauge_kpa = 0.0;
+        p.validate().unwrap();
+        p.gas.supply_gauge_kpa = -1.0;
+        assert!(p
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .starts_with("gas.supply_gauge_kpa"));
+        p.gas.supply_gauge_kpa = 0.0;
+        let cal = CalibrationParams::default();
+        let mut f = SimFinger::new(&p, &SensorParams::default(), &cal, 1).unwrap();
+        f.set_position_mm(30.0).unwrap();
+        for v in [8.0, 2.0] {
+            let code = f.calibration().dac_from_volts(v);
+            for _ in 0..500 {
+                f.tick(code);
+            }
+        }
+        assert_eq!(f.plant().position_mm(), 30.0);
+        let (p1, p2) = f.plant().pressures_pa();
+        assert!((p1 - f.plant().atm_pa()).abs() < 1.0 && (p2 - f.plant().atm_pa()).abs() < 1.0);
     }
 
     #[test]

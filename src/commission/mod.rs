@@ -1,0 +1,4 @@
+//! Commissioning a gripper (issue 12): the checks, and the orchestration that runs them.
+
+/// Sensor and valve checks: the pure analysis of the experiments.
+pub mod checks;
