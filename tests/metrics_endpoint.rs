@@ -162,7 +162,7 @@ fn the_endpoint_serves_typed_metrics_that_move() {
     for f in ["0", "1", "2"] {
         a.counter("tpgd_bound_exits_total", &[("finger", f)]);
         a.counter("tpgd_bound_reopens_total", &[("finger", f)]);
-        let modes: f64 = ["idle", "tracking", "fault"]
+        let modes: f64 = ["idle", "tracking", "open_loop", "fault"]
             .iter()
             .map(|m| a.gauge("tpgd_finger_mode", &[("finger", f), ("mode", m)]))
             .sum();

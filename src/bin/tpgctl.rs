@@ -408,6 +408,7 @@ fn state_text(s: &tpgd::finger::FingerState) -> String {
     match s {
         Idle => "idle".into(),
         Tracking => "tracking".into(),
+        OpenLoop => "open_loop".into(),
         Fault(r) => format!("fault({r:?})"),
     }
 }

@@ -280,6 +280,32 @@ fn log_event(ev: &EngineEvent, overruns: &mut OverrunLog) {
             ),
             _ => tracing::info!(finger = finger.index(), cycle, ?from, ?to, "finger state"),
         },
+        EngineEvent::ProgramEnded {
+            id,
+            finger,
+            cycle,
+            end,
+            segment,
+            position_mm,
+        } => match end {
+            crate::control::excite::ProgramEnd::Completed => tracing::info!(
+                id,
+                finger = finger.index(),
+                cycle,
+                segment,
+                position_mm,
+                "excite program completed: holding"
+            ),
+            _ => tracing::warn!(
+                id,
+                finger = finger.index(),
+                cycle,
+                segment,
+                position_mm,
+                reason = end.name(),
+                "excite program aborted"
+            ),
+        },
         EngineEvent::SegmentStarted {
             finger,
             cycle,
@@ -330,6 +356,10 @@ pub fn status_line(s: &EngineStatus, degraded: bool) -> String {
             FingerState::Tracking => {
                 out.push_str(&format!("f{i} tracking {:.1} mm", f.position_mm))
             }
+            FingerState::OpenLoop => out.push_str(&format!(
+                "f{i} open_loop {:.1} mm (excite segment {})",
+                f.position_mm, f.program_segment
+            )),
             FingerState::Fault(r) => out.push_str(&format!("f{i} fault({})", r.name())),
         }
     }

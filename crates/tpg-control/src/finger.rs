@@ -59,6 +59,7 @@ use serde::{Deserialize, Serialize};
 use tpg_protocol::{AdcCode, DacCode};
 
 use crate::calibration::{Calibration, CalibrationError, CalibrationParams};
+use crate::excite::{ProgramEnd, StartRefusal, ValveProgram, SPEED_WINDOW_TICKS};
 use crate::{ControlOutput, Controller, ControllerParams, ParamError, Reference};
 
 /// The valve's closed centre, V (MPYE-5: 0–10 V setpoint, all ports closed at 5 V).
@@ -647,6 +648,9 @@ pub enum FingerState {
     Idle,
     /// Following a reference in closed loop.
     Tracking,
+    /// Playing an open-loop valve program ([`crate::excite`]): no controller, the window and
+    /// speed guards; at its end the finger holds (idle, hold).
+    OpenLoop,
     /// Latched fault: the safe output until `reset`.
     Fault(FaultReason),
 }
@@ -748,6 +752,23 @@ pub struct Finger {
     /// The clamped reference of the previous period, mm (NaN at a tracking start).
     prev_reference_mm: f64,
     osc: Oscillation,
+    /// The open-loop program played in [`FingerState::OpenLoop`], kept after it ends until a
+    /// new one replaces it (handed back then, so it is never freed on the RT thread).
+    program: Option<Box<ValveProgram>>,
+    /// Periods since the program started.
+    program_ticks: u64,
+    /// The program's segment walk: (index, start time s).
+    program_cursor: (usize, f64),
+    /// The segment playing (or the last one played).
+    program_segment: usize,
+    /// The window guard's edges, mm.
+    program_window_mm: (f64, f64),
+    /// How the last program ended, until the caller takes it ([`Finger::take_program_end`]).
+    program_end: Option<ProgramEnd>,
+    /// The last positions while the program plays, for the speed guard (a fixed ring).
+    speed_ring_mm: [f64; SPEED_WINDOW_TICKS + 1],
+    speed_head: usize,
+    speed_len: usize,
 }
 
 /// The oscillation detector's state: a fixed ring of the step numbers of the last saturated
@@ -890,6 +911,15 @@ impl Finger {
             ferror_over: 0,
             prev_reference_mm: f64::NAN,
             osc: Oscillation::new(&config.supervision, period_s),
+            program: None,
+            program_ticks: 0,
+            program_cursor: (0, 0.0),
+            program_segment: 0,
+            program_window_mm: (f64::NAN, f64::NAN),
+            program_end: None,
+            speed_ring_mm: [f64::NAN; SPEED_WINDOW_TICKS + 1],
+            speed_head: 0,
+            speed_len: 0,
         };
         finger.begin_stop();
         Ok(finger)
@@ -917,7 +947,7 @@ impl Finger {
     fn begin_stop(&mut self) {
         let s = &self.config.stop;
         let action = match self.state {
-            FingerState::Tracking => {
+            FingerState::Tracking | FingerState::OpenLoop => {
                 self.stop = None;
                 return;
             }
@@ -1090,6 +1120,10 @@ impl Finger {
         self.ref_ticks = 0;
         self.pending_restart = true;
         self.last_segment = 0;
+        if self.state == FingerState::OpenLoop {
+            self.program_end = Some(ProgramEnd::Superseded);
+            self.state = FingerState::Idle;
+        }
         if self.state == FingerState::Idle {
             self.controller.reset();
             self.state = FingerState::Tracking;
@@ -1117,6 +1151,121 @@ impl Finger {
         self.set_reference(Reference::Hold { position_mm })
     }
 
+    /// Plays `program` open-loop from the next step on ([`crate::excite`], state
+    /// [`FingerState::OpenLoop`]). Returns the previous program and reference (the caller drops
+    /// them off the RT thread); a tracking finger's reference is released. Refused, with the
+    /// program handed back, in a fault, before the first feedback, or when the position is not
+    /// inside the program's window. The program must have been validated
+    /// ([`ValveProgram::validate`]).
+    ///
+    /// # Real-time
+    ///
+    /// Moves boxes, allocates and frees nothing.
+    #[allow(clippy::type_complexity)] // the two hand-backs, named in the doc
+    pub fn start_program(
+        &mut self,
+        program: Box<ValveProgram>,
+    ) -> Result<(Option<Box<ValveProgram>>, Option<Reference>), (Box<ValveProgram>, StartRefusal)>
+    {
+        if matches!(self.state, FingerState::Fault(_)) {
+            return Err((program, StartRefusal::Faulted));
+        }
+        if !self.position_mm.is_finite() {
+            return Err((program, StartRefusal::NoFeedback));
+        }
+        let l = &self.config.limits;
+        let (lo, hi) = program.window_mm(l.soft_min_mm, l.soft_max_mm);
+        if !(lo < hi && self.position_mm >= lo && self.position_mm <= hi) {
+            return Err((program, StartRefusal::OutsideWindow));
+        }
+        if self.state == FingerState::OpenLoop {
+            self.program_end = Some(ProgramEnd::Superseded);
+        }
+        let old_program = self.program.replace(program);
+        let old_reference = self.reference.take();
+        self.state = FingerState::OpenLoop;
+        self.stop = None;
+        self.reference_mm = f64::NAN;
+        self.program_ticks = 0;
+        self.program_cursor = (0, 0.0);
+        self.program_segment = 0;
+        self.program_window_mm = (lo, hi);
+        self.speed_len = 0;
+        self.speed_head = 0;
+        Ok((old_program, old_reference))
+    }
+
+    /// The last program started (kept after it ended).
+    pub fn program(&self) -> Option<&ValveProgram> {
+        self.program.as_deref()
+    }
+
+    /// The program segment playing (or last played).
+    pub fn program_segment(&self) -> usize {
+        self.program_segment
+    }
+
+    /// How the last program ended, once: the engine reports it as an event.
+    pub fn take_program_end(&mut self) -> Option<ProgramEnd> {
+        self.program_end.take()
+    }
+
+    /// One open-loop period: the guards on the position just measured, then the program's
+    /// voltage (or its end into the hold).
+    fn program_step(&mut self, fresh: bool) {
+        let (lo, hi) = self.program_window_mm;
+        let y = self.position_mm;
+        if fresh {
+            let n = self.speed_ring_mm.len();
+            self.speed_ring_mm[self.speed_head] = y;
+            self.speed_head = (self.speed_head + 1) % n;
+            self.speed_len = (self.speed_len + 1).min(n);
+        }
+        if !(y >= lo && y <= hi) {
+            return self.end_program(ProgramEnd::Window);
+        }
+        let n = self.speed_ring_mm.len();
+        if self.speed_len == n {
+            // The newest sample is just behind the head, the oldest at it.
+            let newest = self.speed_ring_mm[(self.speed_head + n - 1) % n];
+            let oldest = self.speed_ring_mm[self.speed_head];
+            let speed = (newest - oldest).abs() / (SPEED_WINDOW_TICKS as f64 * self.period_s);
+            if let Some(p) = &self.program {
+                if speed > p.max_speed_mm_s {
+                    return self.end_program(ProgramEnd::Speed);
+                }
+            }
+        }
+        let t_s = self.program_ticks as f64 * self.period_s;
+        self.program_ticks = self.program_ticks.saturating_add(1);
+        let Some(p) = &self.program else {
+            return self.end_program(ProgramEnd::Completed);
+        };
+        match p.volts_at(t_s, &mut self.program_cursor) {
+            Some((segment, v)) => {
+                self.program_segment = segment;
+                self.valve_v = match p.relative_to {
+                    crate::excite::VoltageBase::Null => {
+                        self.config.stop.null_v.unwrap_or(VALVE_CENTRE_V)
+                            + f64::from(self.config.valve_sign) * v
+                    }
+                    crate::excite::VoltageBase::Absolute => v,
+                }
+                .clamp(0.0, 10.0);
+            }
+            None => self.end_program(ProgramEnd::Completed),
+        }
+    }
+
+    /// Ends the program into the active hold of the position measured now (whatever
+    /// `stop.idle` says: the program drove the finger, so it must not be left to creep).
+    fn end_program(&mut self, end: ProgramEnd) {
+        self.program_end = Some(end);
+        self.state = FingerState::Idle;
+        self.begin_stop();
+        self.stop = Some(StopAction::Hold);
+    }
+
     /// Emergency stop: Fault(EStop) (unless already faulted), safe output from now on.
     pub fn estop(&mut self) {
         self.fault(FaultReason::EStop);
@@ -1126,6 +1275,9 @@ impl Finger {
     /// MCU). The first fault is kept until [`Finger::reset`].
     pub fn fault(&mut self, reason: FaultReason) {
         if !matches!(self.state, FingerState::Fault(_)) {
+            if self.state == FingerState::OpenLoop {
+                self.program_end = Some(ProgramEnd::Fault(reason));
+            }
             self.state = FingerState::Fault(reason);
             self.reference_mm = f64::NAN;
             self.begin_stop();
@@ -1135,6 +1287,9 @@ impl Finger {
     /// Clears a fault (or stops tracking): Idle, controller reset, the stale-feedback timer
     /// restarted. Returns the reference for dropping off the RT thread.
     pub fn reset(&mut self) -> Option<Reference> {
+        if self.state == FingerState::OpenLoop {
+            self.program_end = Some(ProgramEnd::Superseded);
+        }
         self.state = FingerState::Idle;
         self.controller.reset();
         self.stale_ticks = 0;
@@ -1223,7 +1378,10 @@ impl Finger {
                 // else: a tick without fresh feedback holds the previous command.
             }
         }
-        if self.state != FingerState::Tracking {
+        if self.state == FingerState::OpenLoop {
+            self.program_step(fresh.is_some());
+        }
+        if !matches!(self.state, FingerState::Tracking | FingerState::OpenLoop) {
             match self.stop {
                 Some(StopAction::Hold) if fresh.is_some() && self.position_mm.is_finite() => {
                     if !self.hold_target_mm.is_finite() {
@@ -1291,7 +1449,7 @@ impl Finger {
             self.fault(FaultReason::EncoderJump);
         } else if pa_kpa > l.pressure_max_kpa || pb_kpa > l.pressure_max_kpa {
             self.fault(FaultReason::OverPressure);
-        } else if self.state == FingerState::Tracking
+        } else if matches!(self.state, FingerState::Tracking | FingerState::OpenLoop)
             && (position_mm < l.soft_min_mm - l.soft_overtravel_mm
                 || position_mm > l.soft_max_mm + l.soft_overtravel_mm)
         {

@@ -34,6 +34,8 @@
 
 /// Conversions between raw MCU codes and mm / kPa / volts, shared by the simulator and the host.
 pub mod calibration;
+/// Open-loop valve programs for identification (issue 12).
+pub mod excite;
 /// One finger: calibration, safety limits, reference and controller behind a state machine.
 pub mod finger;
 pub mod fopid;

@@ -29,6 +29,7 @@ use serde::Serialize;
 
 use crate::seqlock::SeqLock;
 use crate::stats::{RtCounters, RtStats};
+use tpg_control::excite::{ProgramEnd, ValveProgram};
 use tpg_control::finger::{FaultReason, FingerState, StopAction};
 use tpg_control::{Controller, Reference};
 use tpg_link::LinkCounters;
@@ -97,6 +98,19 @@ pub enum EngineCommand {
         /// Addressed fingers.
         target: Target,
     },
+    /// Play an open-loop valve program on one finger (`tpg_control::excite`), starting this
+    /// cycle; built and validated off-RT (`ValveProgram::validate`). Acknowledged by
+    /// [`EngineEvent::Applied`] at its start; its end is [`EngineEvent::ProgramEnded`] and the
+    /// status's `program_*` fields. A finger in a fault, without feedback, or outside the
+    /// program's window refuses it ([`RejectReason::FingerFaulted`], [`RejectReason::NoFeedback`],
+    /// [`RejectReason::OutsideWindow`]); the program it replaces comes back as
+    /// [`Handback::Program`].
+    Excite {
+        /// The finger.
+        finger: FingerId,
+        /// The program.
+        program: Box<ValveProgram>,
+    },
     /// Swap in a controller built off-RT (bumpless when its orders and memory match, see
     /// `Controller::transfer_state_from`); the old one comes back as [`Handback::Controller`].
     Retune {
@@ -161,6 +175,7 @@ impl EngineCommand {
             EngineCommand::SetReference { .. } => "set_reference",
             EngineCommand::SetReferences { .. } => "set_references",
             EngineCommand::Hold { .. } => "hold",
+            EngineCommand::Excite { .. } => "excite",
             EngineCommand::Retune { .. } => "retune",
             EngineCommand::EStop => "estop",
             EngineCommand::Reset { .. } => "reset",
@@ -198,6 +213,8 @@ pub enum Handback {
     },
     /// A reference replaced by a newer one (only those owning heap memory come back).
     Reference(Reference),
+    /// An open-loop program replaced by a newer one.
+    Program(Box<ValveProgram>),
     /// The answer to [`EngineCommand::Stats`].
     Stats {
         /// The request.
@@ -229,6 +246,10 @@ pub enum RejectReason {
     StallAlreadyRan,
     /// The request reached the RT loop after its `not_after_ns`: it was not applied.
     Expired,
+    /// No position feedback from the finger yet: an open-loop program has nothing to guard with.
+    NoFeedback,
+    /// The finger is outside the open-loop program's window (soft limits minus its margin).
+    OutsideWindow,
 }
 
 /// A link problem, as a `Copy` value.
@@ -308,6 +329,23 @@ pub enum EngineEvent {
         from: FingerState,
         /// After.
         to: FingerState,
+    },
+    /// A finger's open-loop program ended (the `excite` request `id`): completed, a guard
+    /// tripped, a fault, or another command superseded it.
+    ProgramEnded {
+        /// The `excite` request.
+        id: RequestId,
+        /// Whose.
+        #[serde(serialize_with = "ser_finger")]
+        finger: FingerId,
+        /// Cycle.
+        cycle: u64,
+        /// How.
+        end: ProgramEnd,
+        /// The segment that was playing.
+        segment: u32,
+        /// The position then, mm.
+        position_mm: f64,
     },
     /// A finger's reference started a new segment (the envelope restarted).
     SegmentStarted {
@@ -492,6 +530,12 @@ pub struct FingerStatus {
     pub bound_exits: u32,
     /// The controller's envelope re-openings so far.
     pub bound_reopens: u32,
+    /// The last `excite` request started on this finger (0: none yet).
+    pub program_id: RequestId,
+    /// The segment of that program playing (or last played).
+    pub program_segment: u32,
+    /// How it ended (None: still playing, or none yet).
+    pub program_end: Option<ProgramEnd>,
 }
 
 /// The live status the service reads without locks: written by the RT thread every cycle.
@@ -547,7 +591,7 @@ impl EngineStatus {
 }
 
 /// Words per [`FingerStatus`] in the sequence lock.
-const FINGER_WORDS: usize = 13;
+const FINGER_WORDS: usize = 15;
 /// Words of [`LinkCounters`].
 const LINK_WORDS: usize = 16;
 /// Words of the whole [`EngineStatus`].
@@ -635,6 +679,8 @@ impl EngineStatus {
             w.u64(f.feedback_age_cycles);
             w.u64(u64::from(f.bound_exits));
             w.u64(u64::from(f.bound_reopens));
+            w.u64(f.program_id);
+            w.u64(encode_program_end(f.program_end) | u64::from(f.program_segment) << 32);
         }
         let r = &self.rt;
         w.u64(r.cycles);
@@ -702,6 +748,9 @@ impl EngineStatus {
             feedback_age_cycles: r.u64(),
             bound_exits: r.u64() as u32,
             bound_reopens: r.u64() as u32,
+            program_id: r.u64(),
+            program_end: decode_program_end(r.peek()),
+            program_segment: (r.u64() >> 32) as u32,
         });
         let rt = RtCounters {
             cycles: r.u64(),
@@ -1071,6 +1120,7 @@ fn encode_state(s: FingerState) -> u64 {
     match s {
         FingerState::Idle => 0,
         FingerState::Tracking => 1,
+        FingerState::OpenLoop => 3,
         FingerState::Fault(r) => {
             let (code, bits) = match r {
                 FaultReason::StaleFeedback => (0, 0),
@@ -1098,6 +1148,7 @@ fn decode_state(w: u64) -> FingerState {
     match w & 0xFF {
         0 => FingerState::Idle,
         1 => FingerState::Tracking,
+        3 => FingerState::OpenLoop,
         _ => FingerState::Fault(match (w >> 8) & 0xFF {
             0 => FaultReason::StaleFeedback,
             1 => FaultReason::SoftLimit,
@@ -1114,6 +1165,35 @@ fn decode_state(w: u64) -> FingerState {
             13 => FaultReason::ValveSupply,
             _ => FaultReason::LinkFault,
         }),
+    }
+}
+
+/// How a program ended, in the low 32 bits: 0 none, 1 completed, 2 window, 3 speed, 4
+/// superseded, 5 + the fault's [`encode_state`] code and bits × 256 for a fault.
+fn encode_program_end(e: Option<ProgramEnd>) -> u64 {
+    match e {
+        None => 0,
+        Some(ProgramEnd::Completed) => 1,
+        Some(ProgramEnd::Window) => 2,
+        Some(ProgramEnd::Speed) => 3,
+        Some(ProgramEnd::Superseded) => 4,
+        Some(ProgramEnd::Fault(r)) => 5 | (encode_state(FingerState::Fault(r)) >> 8) << 8,
+    }
+}
+
+/// Inverse of [`encode_program_end`] (reads the low 32 bits).
+fn decode_program_end(w: u64) -> Option<ProgramEnd> {
+    let w = w & 0xFFFF_FFFF;
+    match w & 0xFF {
+        0 => None,
+        1 => Some(ProgramEnd::Completed),
+        2 => Some(ProgramEnd::Window),
+        3 => Some(ProgramEnd::Speed),
+        4 => Some(ProgramEnd::Superseded),
+        _ => match decode_state(2 | (w >> 8) << 8) {
+            FingerState::Fault(r) => Some(ProgramEnd::Fault(r)),
+            _ => Some(ProgramEnd::Fault(FaultReason::LinkFault)),
+        },
     }
 }
 
@@ -1173,6 +1253,13 @@ mod tests {
             fs.retune_cycle = k + 3;
             fs.feedback_age_cycles = i as u64;
             fs.stop = [None, Some(StopAction::Hold), Some(StopAction::SafeOutput)][i];
+            fs.program_id = k + 11;
+            fs.program_segment = i as u32 * 7;
+            fs.program_end = [
+                None,
+                Some(ProgramEnd::Speed),
+                Some(ProgramEnd::Fault(FaultReason::SensorFault(0x0A))),
+            ][i];
         }
         s.rt.cycles = k;
         s.rt.overruns = 2;
@@ -1202,7 +1289,11 @@ mod tests {
     fn every_state_round_trips() {
         let mut reasons = FaultReason::ALL;
         reasons[4] = FaultReason::SensorFault(0xA5);
-        let mut states = vec![FingerState::Idle, FingerState::Tracking];
+        let mut states = vec![
+            FingerState::Idle,
+            FingerState::Tracking,
+            FingerState::OpenLoop,
+        ];
         states.extend(reasons.map(FingerState::Fault));
         for s in states {
             assert_eq!(decode_state(encode_state(s)), s, "{s:?}");
@@ -1214,6 +1305,24 @@ mod tests {
                     "{s:?} {stop:?}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn every_program_end_round_trips() {
+        let mut ends = vec![
+            None,
+            Some(ProgramEnd::Completed),
+            Some(ProgramEnd::Window),
+            Some(ProgramEnd::Speed),
+            Some(ProgramEnd::Superseded),
+        ];
+        let mut reasons = FaultReason::ALL;
+        reasons[4] = FaultReason::SensorFault(0xA5);
+        ends.extend(reasons.map(|r| Some(ProgramEnd::Fault(r))));
+        for e in ends {
+            let w = encode_program_end(e) | 63 << 32;
+            assert_eq!(decode_program_end(w), e, "{e:?}");
         }
     }
 

@@ -51,6 +51,7 @@
 //!
 //! [`ManualClock`]: super::clock::ManualClock
 
+use tpg_control::excite::{ProgramEnd, StartRefusal};
 use tpg_control::finger::{
     FaultReason, Finger, FingerFeedback, FingerOutput, FingerState, StopAction, SwapOutcome,
 };
@@ -185,6 +186,8 @@ pub struct Engine<L: Link + ?Sized, C: Clock> {
     segments: [Option<u32>; FINGERS],
     outputs: [Option<FingerOutput>; FINGERS],
     retunes: [(u64, u64); FINGERS],
+    /// The last `excite` request per finger (0: none) and how it ended (None: playing or none).
+    programs: [(u64, Option<ProgramEnd>); FINGERS],
     wake_max_ns: u64,
     exec_max_ns: u64,
     last_wake: Option<Wake>,
@@ -248,6 +251,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
             segments: [None; FINGERS],
             outputs: [None; FINGERS],
             retunes: [(0, 0); FINGERS],
+            programs: [(0, None); FINGERS],
             wake_max_ns: 0,
             exec_max_ns: 0,
             last_wake: None,
@@ -669,6 +673,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 | EngineCommand::SetReference { .. }
                 | EngineCommand::SetReferences { .. }
                 | EngineCommand::Hold { .. }
+                | EngineCommand::Excite { .. }
         );
         if moves_or_refs && self.estop {
             return self.reject(req, RejectReason::EStopLatched);
@@ -744,6 +749,35 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                     self.retire(old);
                 }
                 self.applied(id, name);
+            }
+            EngineCommand::Excite { finger, program } => {
+                let i = finger.index();
+                match self.fingers[i].start_program(program) {
+                    Ok((old_program, old_reference)) => {
+                        // A program it superseded ends under its own id.
+                        self.report_program_end(i);
+                        if let Some(p) = old_program {
+                            self.hand_back(Handback::Program(p));
+                        }
+                        self.segments[i] = None;
+                        self.retire(old_reference);
+                        self.programs[i] = (id, None);
+                        self.applied(id, name);
+                    }
+                    Err((program, refusal)) => {
+                        let reason = match refusal {
+                            StartRefusal::Faulted => RejectReason::FingerFaulted,
+                            StartRefusal::NoFeedback => RejectReason::NoFeedback,
+                            StartRefusal::OutsideWindow => RejectReason::OutsideWindow,
+                        };
+                        let req = EngineRequest {
+                            id,
+                            command: EngineCommand::Excite { finger, program },
+                            not_after_ns: None,
+                        };
+                        return self.reject(req, reason);
+                    }
+                }
             }
             EngineCommand::Retune { finger, controller } => {
                 let i = finger.index();
@@ -873,6 +907,21 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
         }
     }
 
+    /// Emits finger `i`'s program end, if one is pending, under its request id.
+    fn report_program_end(&mut self, i: usize) {
+        if let Some(end) = self.fingers[i].take_program_end() {
+            self.programs[i].1 = Some(end);
+            self.rt.emit(EngineEvent::ProgramEnded {
+                id: self.programs[i].0,
+                finger: FingerId::ALL[i],
+                cycle: self.cycle,
+                end,
+                segment: self.fingers[i].program_segment() as u32,
+                position_mm: self.fingers[i].position_mm(),
+            });
+        }
+    }
+
     /// Step 4.
     fn step_fingers(&mut self) {
         for i in 0..FINGERS {
@@ -922,6 +971,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                     }
                 }
             }
+            self.report_program_end(i);
             self.outputs[i] = Some(out);
         }
         if !self.first_feedback && self.fed.iter().all(|&f| f) {
@@ -1053,6 +1103,9 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 stop: self.fingers[i].stop_reaction(),
                 bound_exits: s.bound_exits,
                 bound_reopens: s.bound_reopens,
+                program_id: self.programs[i].0,
+                program_segment: self.fingers[i].program_segment() as u32,
+                program_end: self.programs[i].1,
             }
         });
         let status = EngineStatus {
