@@ -401,7 +401,7 @@ mod tests {
         // Phase at τ = 2: 1·2 + 2·4/4 = 4 cycles: back at 0; the instantaneous frequency 3 Hz.
         assert!(s.at(2.0).abs() < 1e-9);
         assert!(
-            (s.at(0.25) - (2.0 * std::f64::consts::PI * (0.25 + 0.5 * 0.0625 / 2.0)).sin()).abs()
+            (s.at(0.25) - (2.0 * std::f64::consts::PI * (0.25 + 2.0 * 0.0625 / 4.0)).sin()).abs()
                 < 1e-12
         );
     }
@@ -418,7 +418,7 @@ mod tests {
             .validate()
             .unwrap_err();
         assert_eq!(e.path, "program.segments[0].duration_s");
-        let mut p = ValveProgram::relative(vec![pulse(1.0, 0.1)]);
+        let mut p = ValveProgram::relative(vec![pulse(-1.0, 0.1)]);
         p.relative_to = VoltageBase::Absolute;
         assert_eq!(p.validate().unwrap_err().path, "program.segments[0].v");
         p.segments[0] = pulse(6.0, 0.1);
