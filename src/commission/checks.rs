@@ -34,6 +34,7 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 
 use crate::calibration::PressureSensorParams;
+use crate::control::excite::{ProgramEnd, ProgramSegment, ValveProgram, VoltageBase};
 use crate::control::record::SampleRecord;
 
 /// The MPYE-5's closed centre, V.
@@ -337,56 +338,6 @@ pub struct DriveStats {
 
 /// Fewest samples the steady part of a travel needs (50 ms at 1 kHz).
 pub const MIN_STEADY_SAMPLES: usize = 50;
-
-impl DriveStats {
-    /// Reduces the rows of one drive (in time order, the drive's own rows: the runner keeps
-    /// only those with the open-loop state and the drive's setpoint). The steady part is the
-    /// middle half of the distance travelled: the acceleration and the approach to the window
-    /// edge are left out, where the force balance has an inertia term.
-    pub fn from_rows(setpoint_v: f64, rows: &[SampleRecord]) -> Self {
-        let known: Vec<&SampleRecord> = rows
-            .iter()
-            .filter(|r| r.position_mm.is_finite() && r.pa_kpa.is_finite() && r.pb_kpa.is_finite())
-            .collect();
-        let (Some(first), Some(last)) = (known.first(), known.last()) else {
-            return Self {
-                setpoint_v,
-                moved_mm: 0.0,
-                max_kpa: f64::NAN,
-                mean_pa_kpa: f64::NAN,
-                mean_pb_kpa: f64::NAN,
-                steady_samples: 0,
-            };
-        };
-        let (x0, x1) = (first.position_mm, last.position_mm);
-        let moved = x1 - x0;
-        let max_kpa = known
-            .iter()
-            .map(|r| r.pa_kpa.max(r.pb_kpa))
-            .fold(f64::NEG_INFINITY, f64::max);
-        let (lo, hi) = (x0 + 0.25 * moved, x0 + 0.75 * moved);
-        let (lo, hi) = (lo.min(hi), lo.max(hi));
-        let (mut sa, mut sb, mut n) = (0.0, 0.0, 0usize);
-        if moved.abs() > 0.0 {
-            for r in &known {
-                if r.position_mm > lo && r.position_mm < hi {
-                    sa += r.pa_kpa;
-                    sb += r.pb_kpa;
-                    n += 1;
-                }
-            }
-        }
-        let mean = |s: f64| if n > 0 { s / n as f64 } else { f64::NAN };
-        Self {
-            setpoint_v,
-            moved_mm: moved,
-            max_kpa,
-            mean_pa_kpa: mean(sa),
-            mean_pb_kpa: mean(sb),
-            steady_samples: n,
-        }
-    }
-}
 
 /// What the two drives showed (the numbers behind [`SignDecision`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -992,4 +943,405 @@ pub fn fragment_toml(fingers: usize, checks: &[FingerCheck]) -> String {
         }
     }
     out
+}
+
+/// What the check needs to know about the finger from its configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FingerFacts {
+    /// Finger index.
+    pub finger: usize,
+    /// `limits.soft_min_mm`.
+    pub soft_min_mm: f64,
+    /// `limits.soft_max_mm`.
+    pub soft_max_mm: f64,
+    /// `valve_sign`.
+    pub valve_sign: i8,
+    /// `calibration.encoder.invert`.
+    pub encoder_invert: bool,
+    /// `calibration.pressure_a`.
+    pub pressure_a: PressureSensorParams,
+    /// `calibration.pressure_b`.
+    pub pressure_b: PressureSensorParams,
+}
+
+impl FingerFacts {
+    /// The facts of finger `finger` configured as `c`.
+    pub fn from_config(finger: usize, c: &crate::finger::FingerConfig) -> Self {
+        Self {
+            finger,
+            soft_min_mm: c.limits.soft_min_mm,
+            soft_max_mm: c.limits.soft_max_mm,
+            valve_sign: c.valve_sign,
+            encoder_invert: c.calibration.encoder.invert,
+            pressure_a: c.calibration.pressure_a.clone(),
+            pressure_b: c.calibration.pressure_b.clone(),
+        }
+    }
+}
+
+/// One open-loop program as played: its rows and how it ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Played {
+    /// The finger's rows while the program played (the open-loop state), in time order.
+    pub rows: Vec<SampleRecord>,
+    /// How it ended (None: it was refused and did not start).
+    pub end: Option<ProgramEnd>,
+}
+
+/// The experiments the check needs, on a daemon (`commission::check_live`) or on an offline
+/// simulated finger (the tests).
+///
+/// Between experiments the finger is **parked** open-loop at the closed centre (a program
+/// whose last segment is 5 V for [`PARK_S`]; the next experiment supersedes it), not left to
+/// its hold: with a reversed valve or swapped sensors the hold's loops have the wrong sign and
+/// would run the finger into an end stop between two drives.
+pub trait CheckRig {
+    /// Why an experiment could not be run (the daemon refused, the socket broke).
+    type Error: fmt::Display + fmt::Debug;
+    /// The finger's measured position, mm, after `settle_s` more of whatever it is doing.
+    fn position_mm(&mut self, settle_s: f64) -> Result<f64, Self::Error>;
+    /// Plays `valve_v` (absolute, V) with the window guard `window_mm` until the finger has
+    /// moved `travel_mm` from where it started or `max_s` passed, then parks it. The rows are
+    /// those of the drive (setpoint `valve_v`), `end` is how the program ended or `None` while
+    /// it parks (the drive ended by travel or time).
+    fn drive(
+        &mut self,
+        valve_v: f64,
+        max_s: f64,
+        travel_mm: f64,
+        window_mm: (f64, f64),
+    ) -> Result<Played, Self::Error>;
+    /// Ends the park: the finger goes to its idle stop reaction (`stop.idle`).
+    fn finish(&mut self) -> Result<(), Self::Error>;
+    /// Seconds since some fixed instant (wall time on a daemon, simulated time offline).
+    fn now_s(&mut self) -> f64;
+}
+
+/// How long a drive's park at the closed centre lasts unless superseded, s.
+pub const PARK_S: f64 = 30.0;
+
+/// The program of one drive: `valve_v` for `max_s`, then the park at 5 V, inside `window_mm`.
+pub fn drive_program(valve_v: f64, max_s: f64, window_mm: (f64, f64)) -> ValveProgram {
+    setpoint_program(&[(valve_v, max_s), (CENTRE_V, PARK_S)], window_mm)
+}
+
+/// Why [`run_finger_check`] stopped without a result.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckRunError<E: fmt::Display + fmt::Debug> {
+    /// An experiment could not be run.
+    #[error("finger {finger}: {what}: {source}")]
+    Rig {
+        /// Finger index.
+        finger: usize,
+        /// Which experiment.
+        what: String,
+        /// The rig's error.
+        source: E,
+    },
+    /// The finger is outside the window the checks need.
+    #[error(
+        "finger {finger}: the position {position_mm:.2} mm is not inside finger[{finger}].limits \
+         [{soft_min_mm} + {room_mm}, {soft_max_mm} - {room_mm}] mm, the room the sign drives need: \
+         home the finger (tpgctl home) or move it towards mid-stroke"
+    )]
+    OutsideLimits {
+        /// Finger index.
+        finger: usize,
+        /// Where it is.
+        position_mm: f64,
+        /// `limits.soft_min_mm`.
+        soft_min_mm: f64,
+        /// `limits.soft_max_mm`.
+        soft_max_mm: f64,
+        /// Room needed each side, mm.
+        room_mm: f64,
+    },
+    /// The check's options are invalid.
+    #[error("check options: {0}")]
+    Params(#[from] crate::control::ParamError),
+}
+
+/// Margin kept from the soft limits by the sign drives and probes, mm.
+const LIMIT_MARGIN_MM: f64 = 1.0;
+
+/// The rest after a program before the position is read, s.
+const SETTLE_S: f64 = 0.3;
+
+/// Opening of the press into the retracted stop for the sensor zero and scale, V (the homing
+/// default's 1.5 V: the vented chamber then reads within a few kPa of atmosphere).
+const STOP_PRESS_V: f64 = 1.5;
+
+/// How long the press into the retracted stop lasts, s; its last [`STOP_WINDOW`] rows are read.
+const STOP_PRESS_S: f64 = 1.5;
+
+/// Rows the stop reading is the median of (300 ms at 1 kHz).
+const STOP_WINDOW: usize = 300;
+
+/// The speed guard of the check's programs, mm/s (above the sign drives' ≈ 100–250 mm/s).
+const CHECK_MAX_SPEED_MM_S: f64 = 400.0;
+
+/// A program of constant setpoints (absolute volts) with the window `[lo, hi]` mm.
+pub fn setpoint_program(steps: &[(f64, f64)], window_mm: (f64, f64)) -> ValveProgram {
+    let mut p = ValveProgram::relative(
+        steps
+            .iter()
+            .map(|&(v, duration_s)| ProgramSegment::Hold { v, duration_s })
+            .collect(),
+    );
+    p.relative_to = VoltageBase::Absolute;
+    p.margin_mm = 0.0;
+    p.window_min_mm = Some(window_mm.0);
+    p.window_max_mm = Some(window_mm.1);
+    p.max_speed_mm_s = CHECK_MAX_SPEED_MM_S;
+    p
+}
+
+/// Splits program rows into runs of one setpoint and reduces those at `setpoint_v` (each from
+/// its turning point: a run starts with the motion of the run before) to [`DriveStats`].
+pub fn segment_stats(setpoint_v: f64, rows: &[SampleRecord]) -> DriveStats {
+    let mut stats = DriveStats {
+        setpoint_v,
+        moved_mm: 0.0,
+        max_kpa: f64::NAN,
+        mean_pa_kpa: f64::NAN,
+        mean_pb_kpa: f64::NAN,
+        steady_samples: 0,
+    };
+    let (mut sa, mut sb) = (0.0, 0.0);
+    let mut start = 0;
+    while start < rows.len() {
+        let v = rows[start].valve_v;
+        let mut end = start;
+        while end < rows.len() && rows[end].valve_v == v {
+            end += 1;
+        }
+        let run: Vec<&SampleRecord> = rows[start..end]
+            .iter()
+            .filter(|r| r.position_mm.is_finite() && r.pa_kpa.is_finite() && r.pb_kpa.is_finite())
+            .collect();
+        start = end;
+        if (v - setpoint_v).abs() > 1e-6 || run.len() < 2 {
+            continue;
+        }
+        for r in &run {
+            stats.max_kpa = stats.max_kpa.max(r.pa_kpa.max(r.pb_kpa));
+        }
+        let last = run[run.len() - 1].position_mm;
+        let d = if last >= run[run.len() / 2].position_mm {
+            1.0
+        } else {
+            -1.0
+        };
+        let (turn, _) = run
+            .iter()
+            .enumerate()
+            .fold((0, f64::INFINITY), |(bi, bx), (k, r)| {
+                if d * r.position_mm < bx {
+                    (k, d * r.position_mm)
+                } else {
+                    (bi, bx)
+                }
+            });
+        let x0 = run[turn].position_mm;
+        let moved = last - x0;
+        stats.moved_mm += moved;
+        let (lo, hi) = (x0 + 0.25 * moved, x0 + 0.75 * moved);
+        let (lo, hi) = (lo.min(hi), lo.max(hi));
+        for r in &run[turn..] {
+            if r.position_mm > lo && r.position_mm < hi {
+                sa += r.pa_kpa;
+                sb += r.pb_kpa;
+                stats.steady_samples += 1;
+            }
+        }
+    }
+    if stats.steady_samples > 0 {
+        stats.mean_pa_kpa = sa / stats.steady_samples as f64;
+        stats.mean_pb_kpa = sb / stats.steady_samples as f64;
+    }
+    stats
+}
+
+/// Runs the checks on one finger (docs/operating.md "Checks"): the sign drives and their
+/// decision; when those pass, the valve null search and the press into the retracted stop for
+/// the sensor zero and scale. Problems are in the result; `Err` only when an experiment could
+/// not be run at all. The finger is left in its hold.
+pub fn run_finger_check<R: CheckRig>(
+    rig: &mut R,
+    facts: &FingerFacts,
+    p: &CheckParams,
+) -> Result<FingerCheck, CheckRunError<R::Error>> {
+    p.validate()?;
+    let i = facts.finger;
+    let t0 = rig.now_s();
+    let rig_err = |what: &str| {
+        let what = what.to_string();
+        move |source| CheckRunError::Rig {
+            finger: i,
+            what,
+            source,
+        }
+    };
+    let (smin, smax) = (
+        facts.soft_min_mm + LIMIT_MARGIN_MM,
+        facts.soft_max_mm - LIMIT_MARGIN_MM,
+    );
+    let mut out = FingerCheck {
+        finger: i,
+        drives: None,
+        null: None,
+        stop: None,
+        pressure_a: None,
+        pressure_b: None,
+        problems: Vec::new(),
+        notes: Vec::new(),
+        elapsed_s: 0.0,
+    };
+    let x0 = rig.position_mm(0.0).map_err(rig_err("reading the position"))?;
+    // The sign drives need room either side of the start (they swing about ±window_half_mm).
+    let room = 0.5 * p.window_half_mm;
+    if !(x0 >= smin + room && x0 <= smax - room) {
+        return Err(CheckRunError::OutsideLimits {
+            finger: i,
+            position_mm: x0,
+            soft_min_mm: facts.soft_min_mm,
+            soft_max_mm: facts.soft_max_mm,
+            room_mm: LIMIT_MARGIN_MM + room,
+        });
+    }
+    let up_v = CENTRE_V + p.drive_v;
+    let down_v = CENTRE_V - p.drive_v;
+    let w = p.window_half_mm;
+    let mut rows: Vec<SampleRecord> = Vec::new();
+    // Up by w, down by 2w, up by 2w, down by w: both directions cross the start at speed.
+    for (k, (v, travel)) in [(up_v, w), (down_v, 2.0 * w), (up_v, 2.0 * w), (down_v, w)]
+        .into_iter()
+        .enumerate()
+    {
+        let played = rig
+            .drive(v, p.drive_s, travel, (smin, smax))
+            .map_err(rig_err("a sign drive"))?;
+        // The first drive only positions (it may start from rest the wrong way).
+        if k > 0 {
+            rows.extend(played.rows);
+        }
+        if played.end.is_some() {
+            break;
+        }
+    }
+    let upper_stats = segment_stats(up_v, &rows);
+    let lower_stats = segment_stats(down_v, &rows);
+    let analysis = analyse_drives(
+        i,
+        upper_stats,
+        lower_stats,
+        facts.valve_sign,
+        facts.encoder_invert,
+        p,
+    );
+    out.problems.extend(analysis.problems.iter().cloned());
+    let signs = analysis.signs;
+    out.drives = Some(analysis);
+    let Some(signs) = signs.filter(|_| out.problems.is_empty()) else {
+        rig.finish().map_err(rig_err("ending the check"))?;
+        out.elapsed_s = rig.now_s() - t0;
+        return Ok(out);
+    };
+
+    // The null: bracketed by the drives (the lower moved one way, the upper the other).
+    let half = p.null_half_range();
+    let mut search = NullSearch::new(CENTRE_V, half, p.null_tol_v, p.max_probes);
+    if half == p.drive_v {
+        search = search.with_ends(
+            Motion::of(lower_stats.moved_mm, p.min_motion_mm),
+            Motion::of(upper_stats.moved_mm, p.min_motion_mm),
+        );
+    }
+    // The setpoint that moves the measured position from `from` towards `to`.
+    let towards = |from: f64, to: f64| {
+        if (to > from) == (upper_stats.moved_mm > 0.0) {
+            up_v
+        } else {
+            down_v
+        }
+    };
+    let window = |x: f64, lo: f64, hi: f64| {
+        (
+            lo.min(x - 0.5).max(facts.soft_min_mm),
+            hi.max(x + 0.5).min(facts.soft_max_mm),
+        )
+    };
+    let centre = x0;
+    loop {
+        match search.next() {
+            NullNext::Probe(v) => {
+                let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
+                if (x - centre).abs() > 2.0 * p.probe_window_mm {
+                    rig.drive(towards(x, centre), p.drive_s, (x - centre).abs(), (smin, smax))
+                        .map_err(rig_err("re-centring"))?;
+                }
+                let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
+                let played = rig
+                    .drive(v, p.probe_s, p.probe_window_mm, window(x, smin, smax))
+                    .map_err(rig_err("a null probe"))?;
+                let moved = match (played.rows.first(), played.rows.last()) {
+                    (Some(a), Some(b)) => b.position_mm - a.position_mm,
+                    _ => 0.0,
+                };
+                search.observe(v, Motion::of(moved, p.min_motion_mm));
+            }
+            NullNext::Found(n) => {
+                out.null = Some(n);
+                break;
+            }
+            NullNext::Failed(why) => {
+                out.problems.push(CheckProblem::NullNotFound {
+                    finger: i,
+                    reason: why.to_string(),
+                });
+                break;
+            }
+        }
+    }
+
+    // Zero and scale: pressed into the retracted stop, the rod side at supply, the cap side
+    // vented. Reachable only when the stop reads at or above soft_min_mm (a homed finger).
+    let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
+    let retract_v = CENTRE_V - f64::from(signs.wiring) * STOP_PRESS_V;
+    let pressed = rig
+        .drive(
+            retract_v,
+            STOP_PRESS_S,
+            f64::INFINITY,
+            (facts.soft_min_mm, x.max(facts.soft_min_mm) + 0.5),
+        )
+        .map_err(rig_err("the press into the retracted stop"))?;
+    // Still parked after the whole press: the stop read inside the window all along.
+    if pressed.end.is_none() && pressed.rows.len() >= STOP_WINDOW {
+        let reading = StopReading::from_rows(&pressed.rows, STOP_WINDOW);
+        let (a, b) = reading.corrections(p.supply_kpa, &facts.pressure_a, &facts.pressure_b);
+        out.stop = Some(reading);
+        out.pressure_a = Some(a);
+        out.pressure_b = Some(b);
+        out.notes.push(
+            "the retracted stop gives the cap-side sensor's zero and the rod-side sensor's \
+             scale; the other two need the supply-off check (docs/operating.md \"Checks\")"
+                .into(),
+        );
+    } else {
+        out.notes.push(format!(
+            "sensor zero and scale not measured: the retracted stop reads below \
+             finger[{i}].limits.soft_min_mm = {} mm (home the finger first)",
+            facts.soft_min_mm
+        ));
+    }
+    // Back off the stop into the hold, to where the check started.
+    let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
+    if x >= facts.soft_min_mm && x < centre {
+        rig.drive(towards(x, centre), p.drive_s, centre - x, (smin.min(x), smax))
+            .map_err(rig_err("backing off the stop"))?;
+    }
+    rig.finish().map_err(rig_err("ending the check"))?;
+    out.elapsed_s = rig.now_s() - t0;
+    Ok(out)
 }
