@@ -10,7 +10,7 @@ use std::convert::Infallible;
 
 use tpgd::calibration::CalibrationParams;
 use tpgd::commission::checks::{
-    drive_program, run_finger_check, CheckParams, CheckRig, FingerCheck, FingerFacts, Motion, NullNext,
+    drive_program, finish_program, run_finger_check, CheckParams, CheckRig, FingerCheck, FingerFacts, Motion, NullNext,
     NullSearch, Played,
 };
 use tpgd::control::record::SampleRecord;
@@ -116,7 +116,13 @@ impl CheckRig for SimRig {
     }
 
     fn finish(&mut self) -> Result<(), Infallible> {
-        self.finger.reset();
+        if self.finger.start_program(Box::new(finish_program())).is_ok() {
+            // The park it supersedes ended; then the finish's own end.
+            self.finger.take_program_end();
+            while self.finger.take_program_end().is_none() {
+                self.tick();
+            }
+        }
         Ok(())
     }
 

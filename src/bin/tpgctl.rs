@@ -131,6 +131,31 @@ enum Cmd {
         #[arg(long)]
         force: bool,
     },
+    /// Sensor and valve checks on one finger or all (docs/operating.md "Checks"): supply
+    /// pressure, valve sign, chamber sensors, encoder direction, the valve null and the sensors'
+    /// zero and scale. Prints each result; stops at the first finger with a problem, which it
+    /// names (exit status 1), leaving the finger in its hold.
+    Check {
+        /// Finger index 0–2 (default: all, in order).
+        #[arg(long, short)]
+        finger: Option<usize>,
+        /// The supply pressure the regulator is set to, kPa gauge.
+        #[arg(long, default_value_t = 600.0)]
+        supply_kpa: f64,
+        /// The config file the daemon runs (the fingers' soft limits, valve_sign and
+        /// calibration). Default: /etc/tpgd/tpgd.toml.
+        #[arg(long, default_value = "/etc/tpgd/tpgd.toml")]
+        config: PathBuf,
+        /// Write the config fragment (`[[finger]]` tables with stop.null_v and the sensor
+        /// corrections) here when every check passed.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Replace an existing --out file.
+        #[arg(long)]
+        force: bool,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
     /// Plot a recorded CSV (position vs reference with the bound, valve output, pressures).
     Plot {
         /// The CSV written by `tpgctl record`.
@@ -276,6 +301,18 @@ fn run(cli: Cli) -> Result<(), Failure> {
         return plot(file, out, *force).map_err(Failure::Other);
     }
     let socket = socket_path(&cli);
+    if let Cmd::Check {
+        finger,
+        supply_kpa,
+        config,
+        out,
+        force,
+        json,
+    } = &cli.cmd
+    {
+        check_finger(*finger)?;
+        return check(&socket, *finger, *supply_kpa, config, out.as_deref(), *force, json.json);
+    }
     let (request, json) = match &cli.cmd {
         Cmd::Status(j) => (Request::Status {}, j.json),
         Cmd::Move {
@@ -312,7 +349,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Cmd::Reload(j) => (Request::Reload {}, j.json),
         Cmd::Stats { json, .. } => (Request::Stats {}, json.json),
         Cmd::Record { seconds, .. } => (Request::Record { seconds: *seconds }, false),
-        Cmd::Plot { .. } => unreachable!("handled above"),
+        Cmd::Plot { .. } | Cmd::Check { .. } => unreachable!("handled above"),
     };
     // Before recording for seconds: refuse an --out that must not be written (a symlink, an
     // existing file without --force) and hold the temporary file it will be written to.
@@ -620,5 +657,69 @@ fn plot(file: &Path, out: &Path, force: bool) -> anyhow::Result<()> {
     tpgd::service::recorder::plot_png(&rec, out, force)
         .with_context(|| format!("plotting {} to {}", file.display(), out.display()))?;
     outln!("wrote {}", out.display());
+    Ok(())
+}
+
+/// `tpgctl check`: runs the checks through the daemon and prints each finger's result.
+fn check(
+    socket: &Path,
+    finger: Option<usize>,
+    supply_kpa: f64,
+    config: &Path,
+    out: Option<&Path>,
+    force: bool,
+    json: bool,
+) -> Result<(), Failure> {
+    use tpgd::commission::check_live::{check_fingers, LiveError};
+    use tpgd::commission::checks::{fragment_toml, CheckParams, CheckRunError};
+    let cfg = tpgd::config::Config::load(config)
+        .with_context(|| format!("--config {}", config.display()))?;
+    let params = CheckParams {
+        supply_kpa,
+        ..CheckParams::default()
+    };
+    params
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--{}", e.to_string().replace('_', "-")))?;
+    // Before the experiments: refuse an --out that must not be written.
+    let out_file = out
+        .map(|o| tpgd::service::outfile::OutputFile::create(o, force))
+        .transpose()
+        .context("the fragment's --out")?;
+    let fingers: Vec<usize> = finger.map_or_else(|| (0..api::FINGERS).collect(), |i| vec![i]);
+    let results = match check_fingers(socket, &cfg, &fingers, &params) {
+        Ok(r) => r,
+        Err(CheckRunError::Rig {
+            source: LiveError::Client(e @ ClientError::Connect { .. }),
+            ..
+        }) => return Err(Failure::Unreachable(e.into())),
+        Err(e) => return Err(Failure::Other(e.into())),
+    };
+    if json {
+        outln!(
+            "{}",
+            serde_json::to_string_pretty(&results).context("encoding the results")?
+        );
+    } else {
+        for r in &results {
+            outln!("{r}");
+        }
+    }
+    let failed: Vec<String> = results
+        .iter()
+        .flat_map(|r| r.problems.iter().map(|p| p.to_string()))
+        .collect();
+    if !failed.is_empty() {
+        return Err(Failure::Other(anyhow::anyhow!(
+            "check failed: {}",
+            failed.join("; ")
+        )));
+    }
+    if let Some(mut file) = out_file {
+        use std::io::Write as _;
+        file.write_all(fragment_toml(api::FINGERS, &results).as_bytes())
+            .context("writing the fragment")?;
+        file.commit().context("writing the fragment")?;
+    }
     Ok(())
 }

@@ -51,7 +51,7 @@ pub struct CheckParams {
     /// and a null offset of up to ±0.3 V (the valve still opens ≥ 0.4 V each way), slow enough
     /// (≈ 100–200 mm/s on the simulator) that the drives stay under the speed guard.
     pub drive_v: f64,
-    /// Longest a sign drive may take to cross its window, s. Default 3.
+    /// Longest a sign drive may take to cross its window, s. Default 1.5.
     pub drive_s: f64,
     /// Half-width of the window the sign drives cross, mm. Default 15.
     pub window_half_mm: f64,
@@ -88,7 +88,7 @@ impl Default for CheckParams {
         Self {
             supply_kpa: 600.0,
             drive_v: 0.7,
-            drive_s: 3.0,
+            drive_s: 1.5,
             window_half_mm: 15.0,
             min_motion_mm: 0.5,
             supply_fraction: 0.3,
@@ -997,7 +997,7 @@ pub struct Played {
 /// would run the finger into an end stop between two drives.
 pub trait CheckRig {
     /// Why an experiment could not be run (the daemon refused, the socket broke).
-    type Error: fmt::Display + fmt::Debug;
+    type Error: std::error::Error + 'static;
     /// The finger's measured position, mm, after `settle_s` more of whatever it is doing.
     fn position_mm(&mut self, settle_s: f64) -> Result<f64, Self::Error>;
     /// Plays `valve_v` (absolute, V) with the window guard `window_mm` until the finger has
@@ -1011,7 +1011,9 @@ pub trait CheckRig {
         travel_mm: f64,
         window_mm: (f64, f64),
     ) -> Result<Played, Self::Error>;
-    /// Ends the park: the finger goes to its idle stop reaction (`stop.idle`).
+    /// Ends the park with [`finish_program`]: the finger goes into its active hold of where it
+    /// is (whatever `stop.idle` says: an ended program always holds). With a wiring fault that
+    /// hold's loop has the wrong sign and presses the finger into an end stop, where it stays.
     fn finish(&mut self) -> Result<(), Self::Error>;
     /// Seconds since some fixed instant (wall time on a daemon, simulated time offline).
     fn now_s(&mut self) -> f64;
@@ -1020,6 +1022,12 @@ pub trait CheckRig {
 /// How long a drive's park at the closed centre lasts unless superseded, s.
 pub const PARK_S: f64 = 30.0;
 
+/// A program that completes at once (1 ms at the closed centre): its end puts the finger into
+/// the active hold.
+pub fn finish_program() -> ValveProgram {
+    setpoint_program(&[(CENTRE_V, 0.001)], (-1e6, 1e6))
+}
+
 /// The program of one drive: `valve_v` for `max_s`, then the park at 5 V, inside `window_mm`.
 pub fn drive_program(valve_v: f64, max_s: f64, window_mm: (f64, f64)) -> ValveProgram {
     setpoint_program(&[(valve_v, max_s), (CENTRE_V, PARK_S)], window_mm)
@@ -1027,7 +1035,7 @@ pub fn drive_program(valve_v: f64, max_s: f64, window_mm: (f64, f64)) -> ValvePr
 
 /// Why [`run_finger_check`] stopped without a result.
 #[derive(Debug, thiserror::Error)]
-pub enum CheckRunError<E: fmt::Display + fmt::Debug> {
+pub enum CheckRunError<E: std::error::Error + 'static> {
     /// An experiment could not be run.
     #[error("finger {finger}: {what}: {source}")]
     Rig {

@@ -2,3 +2,5 @@
 
 /// Sensor and valve checks: the pure analysis of the experiments.
 pub mod checks;
+/// The checks through a running daemon (`tpgctl check`) and the wizard's entry point.
+pub mod check_live;
