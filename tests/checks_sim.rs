@@ -81,8 +81,9 @@ impl CheckRig for SimRig {
         max_s: f64,
         travel_mm: f64,
         window: (f64, f64),
+        park_v: f64,
     ) -> Result<Played, Infallible> {
-        let program = drive_program(v, max_s, window);
+        let program = drive_program(v, max_s, window, park_v);
         program.validate().unwrap();
         if self.finger.start_program(Box::new(program)).is_err() {
             return Ok(Played { rows: Vec::new(), end: None });
@@ -105,7 +106,7 @@ impl CheckRig for SimRig {
         }
         if end.is_none() {
             // Park: the next drive supersedes this (as the daemon does on the next `excite`).
-            let park = drive_program(5.0, 0.001, (-1e6, 1e6));
+            let park = drive_program(park_v, 0.001, (-1e6, 1e6), park_v);
             if self.finger.start_program(Box::new(park)).is_err() {
                 end = self.finger.take_program_end();
             } else {
@@ -271,7 +272,11 @@ fn each_fault_is_named_and_a_healthy_finger_passes_on_plants_far_from_the_defaul
 
 #[test]
 fn the_null_found_is_near_the_plants_reference_null() {
-    let mut worst: f64 = 0.0;
+    // Where the still band is narrow (< 0.1 V) its middle is the null within 0.03 V; where it is
+    // wide (twice the friction, a valve overlap) the reference lies inside the band: every
+    // setpoint in it holds the finger still for a probe's 2 s (docs/operating.md "Checks").
+    let mut worst_narrow: f64 = 0.0;
+    let mut failures = Vec::new();
     for (name, plant) in plants() {
         let (r, _) = check(&plant, Fault::None);
         let n = r.null.unwrap_or_else(|| panic!("{name}: {r}"));
@@ -282,12 +287,16 @@ fn the_null_found_is_near_the_plants_reference_null() {
              spool centre {spool:.3} V, check {:.1} s",
             n.null_v, n.band_lo_v, n.band_hi_v, n.probes, r.elapsed_s
         );
-        worst = worst.max((n.null_v - reference).abs());
+        if !(n.band_lo_v - 0.01..=n.band_hi_v + 0.01).contains(&reference) {
+            failures.push(format!("{name}: reference {reference} outside {n:?}"));
+        }
+        if n.band_hi_v - n.band_lo_v < 0.1 {
+            worst_narrow = worst_narrow.max((n.null_v - reference).abs());
+        }
     }
-    println!("worst |null − reference| = {worst:.3} V");
-    // 0.13 V on the plants with twice the friction (a wide still band of 2 s probes), ≤ 0.03 V
-    // on the others (docs/operating.md "Checks").
-    assert!(worst < 0.15, "{worst}");
+    println!("worst |null − reference| with a narrow band = {worst_narrow:.3} V");
+    assert!(worst_narrow <= 0.03, "{worst_narrow}");
+    assert!(failures.is_empty(), "{failures:?}");
 }
 
 #[test]

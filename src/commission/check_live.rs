@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use crate::commission::checks::{
     drive_program, finish_program, run_finger_check, CheckParams, CheckRig, CheckRunError, FingerCheck,
-    FingerFacts, Played, CENTRE_V,
+    FingerFacts, Played,
 };
 use crate::config::Config;
 use crate::control::excite::ValveProgram;
@@ -127,6 +127,7 @@ impl LiveRig {
         max_s: f64,
         travel_mm: f64,
         window: (f64, f64),
+        park_v: f64,
     ) -> Result<Played, LiveError> {
         let socket = self.socket.clone();
         let i = self.finger;
@@ -151,7 +152,7 @@ impl LiveRig {
         // Let the recording start before the drive.
         tokio::time::sleep(Duration::from_millis(20)).await;
         let (x0, _) = finger_status(&socket, i).await?;
-        let id = excite(&socket, i, drive_program(v, max_s, window)).await?;
+        let id = excite(&socket, i, drive_program(v, max_s, window, park_v)).await?;
         let start = Instant::now();
         let mut end = None;
         loop {
@@ -165,7 +166,7 @@ impl LiveRig {
             }
             if (x - x0).abs() >= travel_mm {
                 // Park (superseding the drive).
-                excite(&socket, i, drive_program(CENTRE_V, 0.001, (-1e6, 1e6))).await?;
+                excite(&socket, i, drive_program(park_v, 0.001, (-1e6, 1e6), park_v)).await?;
                 break;
             }
             if start.elapsed().as_secs_f64() >= max_s {
@@ -231,9 +232,10 @@ impl CheckRig for LiveRig {
         max_s: f64,
         travel_mm: f64,
         window_mm: (f64, f64),
+        park_v: f64,
     ) -> Result<Played, LiveError> {
         self.rt
-            .block_on(self.drive_async(valve_v, max_s, travel_mm, window_mm))
+            .block_on(self.drive_async(valve_v, max_s, travel_mm, window_mm, park_v))
     }
 
     fn finish(&mut self) -> Result<(), LiveError> {

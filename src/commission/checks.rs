@@ -624,6 +624,15 @@ impl NullSearch {
         }
     }
 
+    /// The middle of the current bracket (or still band), V: the best estimate so far.
+    pub fn centre_v(&self) -> f64 {
+        if self.still_lo_v.is_nan() {
+            0.5 * (self.lo_v + self.hi_v)
+        } else {
+            0.5 * (self.still_lo_v + self.still_hi_v)
+        }
+    }
+
     /// Probes played so far.
     pub fn probes(&self) -> u32 {
         self.probes
@@ -1001,15 +1010,16 @@ pub trait CheckRig {
     /// The finger's measured position, mm, after `settle_s` more of whatever it is doing.
     fn position_mm(&mut self, settle_s: f64) -> Result<f64, Self::Error>;
     /// Plays `valve_v` (absolute, V) with the window guard `window_mm` until the finger has
-    /// moved `travel_mm` from where it started or `max_s` passed, then parks it. The rows are
-    /// those of the drive (setpoint `valve_v`), `end` is how the program ended or `None` while
-    /// it parks (the drive ended by travel or time).
+    /// moved `travel_mm` from where it started or `max_s` passed, then parks it open-loop at
+    /// `park_v`. The rows are those of the drive (setpoint `valve_v`), `end` is how the program
+    /// ended or `None` while it parks (the drive ended by travel or time).
     fn drive(
         &mut self,
         valve_v: f64,
         max_s: f64,
         travel_mm: f64,
         window_mm: (f64, f64),
+        park_v: f64,
     ) -> Result<Played, Self::Error>;
     /// Ends the park with [`finish_program`]: the finger goes into its active hold of where it
     /// is (whatever `stop.idle` says: an ended program always holds). With a wiring fault that
@@ -1028,9 +1038,10 @@ pub fn finish_program() -> ValveProgram {
     setpoint_program(&[(CENTRE_V, 0.001)], (-1e6, 1e6))
 }
 
-/// The program of one drive: `valve_v` for `max_s`, then the park at 5 V, inside `window_mm`.
-pub fn drive_program(valve_v: f64, max_s: f64, window_mm: (f64, f64)) -> ValveProgram {
-    setpoint_program(&[(valve_v, max_s), (CENTRE_V, PARK_S)], window_mm)
+/// The program of one drive: `valve_v` for `max_s`, then the park at `park_v`, inside
+/// `window_mm`.
+pub fn drive_program(valve_v: f64, max_s: f64, window_mm: (f64, f64), park_v: f64) -> ValveProgram {
+    setpoint_program(&[(valve_v, max_s), (park_v, PARK_S)], window_mm)
 }
 
 /// Why [`run_finger_check`] stopped without a result.
@@ -1084,6 +1095,9 @@ const STOP_PRESS_S: f64 = 1.5;
 
 /// Rows the stop reading is the median of (300 ms at 1 kHz).
 const STOP_WINDOW: usize = 300;
+
+/// A still band wider than this gets a note, V.
+const WIDE_BAND_V: f64 = 0.2;
 
 /// The speed guard of the check's programs, mm/s (above the sign drives' ≈ 100–250 mm/s).
 const CHECK_MAX_SPEED_MM_S: f64 = 400.0;
@@ -1227,7 +1241,7 @@ pub fn run_finger_check<R: CheckRig>(
         .enumerate()
     {
         let played = rig
-            .drive(v, p.drive_s, travel, (smin, smax))
+            .drive(v, p.drive_s, travel, (smin, smax), CENTRE_V)
             .map_err(rig_err("a sign drive"))?;
         // The first drive only positions (it may start from rest the wrong way).
         if k > 0 {
@@ -1285,20 +1299,42 @@ pub fn run_finger_check<R: CheckRig>(
             NullNext::Probe(v) => {
                 let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
                 if (x - centre).abs() > 2.0 * p.probe_window_mm {
-                    rig.drive(towards(x, centre), p.drive_s, (x - centre).abs(), (smin, smax))
-                        .map_err(rig_err("re-centring"))?;
+                    rig.drive(
+                        towards(x, centre),
+                        p.drive_s,
+                        (x - centre).abs(),
+                        (smin, smax),
+                        search.centre_v(),
+                    )
+                    .map_err(rig_err("re-centring"))?;
                 }
                 let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
                 let played = rig
-                    .drive(v, p.probe_s, p.probe_window_mm, window(x, smin, smax))
+                    .drive(
+                        v,
+                        p.probe_s,
+                        p.probe_window_mm,
+                        window(x, smin, smax),
+                        search.centre_v(),
+                    )
                     .map_err(rig_err("a null probe"))?;
                 let moved = match (played.rows.first(), played.rows.last()) {
                     (Some(a), Some(b)) => b.position_mm - a.position_mm,
                     _ => 0.0,
                 };
+                // Parked at the best estimate so far: the next probe starts near equilibrium
+                // rather than from the closed centre's creep.
                 search.observe(v, Motion::of(moved, p.min_motion_mm));
             }
             NullNext::Found(n) => {
+                if n.band_hi_v - n.band_lo_v > WIDE_BAND_V {
+                    out.notes.push(format!(
+                        "the finger stayed still from {:.3} to {:.3} V: high friction or valve \
+                         overlap; the null is the middle of that band, any setpoint in it holds \
+                         the finger for {} s",
+                        n.band_lo_v, n.band_hi_v, p.probe_s
+                    ));
+                }
                 out.null = Some(n);
                 break;
             }
@@ -1322,6 +1358,7 @@ pub fn run_finger_check<R: CheckRig>(
             STOP_PRESS_S,
             f64::INFINITY,
             (facts.soft_min_mm, x.max(facts.soft_min_mm) + 0.5),
+            retract_v,
         )
         .map_err(rig_err("the press into the retracted stop"))?;
     // Still parked after the whole press: the stop read inside the window all along.
@@ -1346,7 +1383,8 @@ pub fn run_finger_check<R: CheckRig>(
     // Back off the stop into the hold, to where the check started.
     let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
     if x >= facts.soft_min_mm && x < centre {
-        rig.drive(towards(x, centre), p.drive_s, centre - x, (smin.min(x), smax))
+        let park = out.null.map_or(CENTRE_V, |n| n.null_v);
+        rig.drive(towards(x, centre), p.drive_s, centre - x, (smin.min(x), smax), park)
             .map_err(rig_err("backing off the stop"))?;
     }
     rig.finish().map_err(rig_err("ending the check"))?;
