@@ -278,3 +278,90 @@ fn api_md_names_the_links_counters_and_the_records_columns() {
         "docs/api.md `record` lists {listed:?}; the schema is {schema:?}"
     );
 }
+
+#[test]
+fn api_md_names_every_excite_field_segment_kind_and_program_end() {
+    use tpgd::control::excite::{ProgramEnd, ProgramSegment, ValveProgram};
+    let sec = section(API, "### Open-loop valve programs (`excite`)");
+    let words: BTreeSet<&str> = backticked(sec).into_iter().collect();
+    // Every field of a full program, as the request spells it.
+    let mut program = ValveProgram::relative(vec![
+        ProgramSegment::Hold {
+            v: 0.0,
+            duration_s: 1.0,
+        },
+        ProgramSegment::Ramp {
+            from_v: 0.0,
+            to_v: 1.0,
+            duration_s: 1.0,
+        },
+        ProgramSegment::Chirp {
+            centre_v: 0.0,
+            amplitude_v: 1.0,
+            f0_hz: 1.0,
+            f1_hz: 2.0,
+            duration_s: 1.0,
+        },
+    ]);
+    program.window_min_mm = Some(1.0);
+    program.window_max_mm = Some(2.0);
+    let json = serde_json::to_value(&program).unwrap();
+    let mut names: Vec<String> = json.as_object().unwrap().keys().cloned().collect();
+    for s in json["segments"].as_array().unwrap() {
+        for (k, v) in s.as_object().unwrap() {
+            names.push(if k == "kind" {
+                v.as_str().unwrap().to_string()
+            } else {
+                k.clone()
+            });
+        }
+    }
+    names.push(
+        serde_json::to_value(tpgd::control::excite::VoltageBase::Absolute)
+            .unwrap()
+            .as_str()
+            .unwrap()
+            .into(),
+    );
+    for n in &names {
+        assert!(
+            words.contains(n.as_str()),
+            "docs/api.md `excite` does not name `{n}` (it names {words:?})"
+        );
+    }
+    for e in [
+        ProgramEnd::Completed,
+        ProgramEnd::Window,
+        ProgramEnd::Speed,
+        ProgramEnd::Superseded,
+    ] {
+        assert!(
+            words.contains(e.name()),
+            "docs/api.md `excite` does not name the end `{}`",
+            e.name()
+        );
+    }
+    // The limits it states are the code's.
+    for (what, n) in [
+        (
+            "1 to 64",
+            tpgd::control::excite::MAX_PROGRAM_SEGMENTS as f64,
+        ),
+        ("(0, 50] Hz", tpgd::control::excite::MAX_CHIRP_HZ),
+        ("at most 60 s in all", tpgd::control::excite::MAX_PROGRAM_S),
+        (
+            "over 10 periods",
+            tpgd::control::excite::SPEED_WINDOW_TICKS as f64,
+        ),
+    ] {
+        assert!(sec.contains(what), "docs/api.md `excite` must say {what:?}");
+        assert!(
+            what.contains(&format!("{n}")),
+            "{what:?} is not the code's {n}"
+        );
+    }
+    assert!(
+        API.contains("`\"open_loop\"`"),
+        "the `state` bullet names open_loop"
+    );
+}

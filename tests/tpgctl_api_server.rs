@@ -40,6 +40,7 @@ impl Backend for Scripted {
             stop_reaction: (state != FingerState::Tracking).then(|| "hold".into()),
             bound_exits: 7 + index as u32,
             bound_reopens: 3,
+            program: None,
         };
         StatusReport {
             cycle: 1234,

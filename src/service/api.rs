@@ -26,6 +26,7 @@ use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::net::{UnixListener, UnixStream};
 use tokio::sync::{mpsc, watch, Semaphore};
 
+use crate::control::excite::ValveProgram;
 use crate::finger::FingerState;
 
 /// Number of fingers a request may address (indices 0, 1, 2).
@@ -75,6 +76,14 @@ pub enum Request {
         /// The shape.
         trajectory: Trajectory,
     },
+    /// Play an open-loop valve program on one finger (docs/api.md "excite"): acknowledged at its
+    /// start; its end shows in `status` (`fingers[i].program`).
+    Excite {
+        /// Finger index 0–2.
+        finger: usize,
+        /// The program (`tpg_control::excite`).
+        program: ValveProgram,
+    },
     /// Emergency stop: every finger to its safe output, latched until `reset`.
     Estop {},
     /// Clear latched faults (and, for all fingers, the e-stop).
@@ -109,6 +118,7 @@ impl Request {
             Request::Grip {} => "grip",
             Request::Release {} => "release",
             Request::Trajectory { .. } => "trajectory",
+            Request::Excite { .. } => "excite",
             Request::Estop {} => "estop",
             Request::Reset { .. } => "reset",
             Request::Reload {} => "reload",
@@ -140,6 +150,15 @@ impl Request {
             Request::Trajectory { finger, trajectory } => {
                 finger_ok(*finger)?;
                 trajectory.validate()
+            }
+            Request::Excite { finger, program } => {
+                finger_ok(*finger)?;
+                program.validate().map_err(|e| {
+                    ApiError::new(
+                        ErrorKind::BadValue,
+                        format!("{} = {}: allowed {}", e.path, e.value, e.allowed),
+                    )
+                })
             }
             Request::Reset { finger: Some(f) } => finger_ok(*f),
             Request::Record { seconds } => {
@@ -325,6 +344,13 @@ pub enum Command {
         /// The shape.
         trajectory: Trajectory,
     },
+    /// Play an open-loop valve program.
+    Excite {
+        /// 0–2.
+        finger: usize,
+        /// The validated program.
+        program: ValveProgram,
+    },
     /// Emergency stop.
     Estop,
     /// Clear faults.
@@ -342,6 +368,7 @@ impl Command {
             Command::Grip => "grip",
             Command::Release => "release",
             Command::Trajectory { .. } => "trajectory",
+            Command::Excite { .. } => "excite",
             Command::Estop => "estop",
             Command::Reset { .. } => "reset",
         }
@@ -504,6 +531,39 @@ pub fn check_motion(
                     Ok(())
                 }
             }
+        }
+        Command::Excite { finger, program } => {
+            let i = *finger;
+            let Some(f) = cfg.finger.get(i) else {
+                return Err(ApiError::bad_finger(i));
+            };
+            let (soft_lo, soft_hi) = (f.limits.soft_min_mm, f.limits.soft_max_mm);
+            let (lo, hi) = program.window_mm(soft_lo, soft_hi);
+            if lo >= hi {
+                return Err(ApiError::bad_value(
+                    "program.margin_mm",
+                    &program.margin_mm,
+                    &format!(
+                        "a window with room inside finger {i}'s soft limits [{soft_lo}, \
+                         {soft_hi}] mm (finger[{i}].limits.soft_min_mm / soft_max_mm); with \
+                         window_min_mm / window_max_mm it is [{lo}, {hi}] mm"
+                    ),
+                ));
+            }
+            let here = here_mm(i);
+            if !(here >= lo && here <= hi) {
+                return Err(ApiError::new(
+                    ErrorKind::Rejected,
+                    format!(
+                        "excite: finger {i} is at {here:.2} mm, outside the program's window \
+                         [{lo}, {hi}] mm (soft limits [{soft_lo}, {soft_hi}] mm minus \
+                         program.margin_mm = {} mm, narrowed by program.window_min_mm / \
+                         window_max_mm): move it inside first",
+                        program.margin_mm
+                    ),
+                ));
+            }
+            Ok(())
         }
         Command::Estop | Command::Reset { .. } => Ok(()),
     }
@@ -686,6 +746,21 @@ pub struct FingerReport {
     /// Times the controller re-opened its envelope around the error.
     #[serde(default)]
     pub bound_reopens: u32,
+    /// The last open-loop program started on this finger (`excite`), `null` if none yet.
+    #[serde(default)]
+    pub program: Option<ProgramReport>,
+}
+
+/// The open-loop program part of a [`FingerReport`] (docs/api.md "excite").
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ProgramReport {
+    /// The `excite` request's id (its `ack`'s `id`).
+    pub id: u64,
+    /// The segment playing, or the last one played (0-based).
+    pub segment: u32,
+    /// `null` while it plays; else how it ended: `completed`, `window`, `speed`,
+    /// `superseded`, or the name of the fault that ended it.
+    pub end: Option<String>,
 }
 
 /// The link part of a [`StatusReport`].
@@ -950,6 +1025,10 @@ pub async fn handle_request<B: Backend>(backend: &B, req: Request) -> Reply {
         Request::Release {} => backend.command(Command::Release).await.map(Reply::Ack),
         Request::Trajectory { finger, trajectory } => backend
             .command(Command::Trajectory { finger, trajectory })
+            .await
+            .map(Reply::Ack),
+        Request::Excite { finger, program } => backend
+            .command(Command::Excite { finger, program })
             .await
             .map(Reply::Ack),
         Request::Estop {} => backend.command(Command::Estop).await.map(Reply::Ack),
@@ -1680,6 +1759,16 @@ mod tests {
                     trajectory: step,
                 },
             ),
+            (
+                Request::Excite {
+                    finger: 0,
+                    program: ValveProgram::relative(vec![]),
+                },
+                Command::Excite {
+                    finger: 0,
+                    program: ValveProgram::relative(vec![]),
+                },
+            ),
             (Request::Estop {}, Command::Estop),
             (
                 Request::Reset { finger: None },
@@ -1689,6 +1778,102 @@ mod tests {
         for (request, command) in pairs {
             assert_eq!(request.name(), command.name(), "{command:?}");
         }
+    }
+
+    #[test]
+    fn excite_requests_are_validated_field_by_field() {
+        let ok = r#"{"cmd":"excite","finger":2,"program":{"relative_to":"absolute","segments":[{"kind":"ramp","from_v":5,"to_v":6,"duration_s":0.5},{"kind":"chirp","centre_v":5,"amplitude_v":0.5,"f0_hz":0.5,"f1_hz":4,"duration_s":2}],"margin_mm":3,"window_min_mm":10,"window_max_mm":60,"max_speed_mm_s":100}}"#;
+        match parse_request(ok).unwrap() {
+            Request::Excite { finger, program } => {
+                assert_eq!(finger, 2);
+                assert_eq!(program.segments.len(), 2);
+                assert_eq!(program.window_mm(0.0, 75.0), (10.0, 60.0));
+            }
+            other => panic!("{other:?}"),
+        }
+        for (line, field) in [
+            (
+                r#"{"cmd":"excite","finger":3,"program":{"segments":[{"kind":"hold","v":0,"duration_s":1}]}}"#,
+                "finger = 3",
+            ),
+            (
+                r#"{"cmd":"excite","finger":0,"program":{"segments":[]}}"#,
+                "program.segments =",
+            ),
+            (
+                r#"{"cmd":"excite","finger":0,"program":{"segments":[{"kind":"hold","v":0,"duration_s":1},{"kind":"hold","v":7,"duration_s":1}]}}"#,
+                "program.segments[1].v = 7",
+            ),
+            (
+                r#"{"cmd":"excite","finger":0,"program":{"segments":[{"kind":"ramp","from_v":0,"to_v":1,"duration_s":-1}]}}"#,
+                "program.segments[0].duration_s = -1",
+            ),
+            (
+                r#"{"cmd":"excite","finger":0,"program":{"segments":[{"kind":"hold","v":0,"duration_s":1}],"max_speed_mm_s":0}}"#,
+                "program.max_speed_mm_s = 0",
+            ),
+            (
+                r#"{"cmd":"excite","finger":0,"program":{"segments":[{"kind":"hold","v":0,"duration_s":1}],"margin_mm":-2}}"#,
+                "program.margin_mm = -2",
+            ),
+        ] {
+            let e = parse_request(line).expect_err(line);
+            assert_eq!(e.kind, ErrorKind::BadValue, "{line}: {e}");
+            assert!(e.message.contains(field), "{line}: {e}");
+        }
+        for (line, stray) in [
+            (
+                r#"{"cmd":"excite","finger":0,"program":{"segments":[{"kind":"hold","v":0,"duration_s":1}],"speed":1}}"#,
+                "speed",
+            ),
+            (
+                r#"{"cmd":"excite","finger":0,"program":{"segments":[{"kind":"hold","v":0,"duration_s":1,"volts":2}]}}"#,
+                "volts",
+            ),
+        ] {
+            let e = parse_request(line).expect_err(line);
+            assert_eq!(e.kind, ErrorKind::BadRequest, "{line}: {e}");
+            assert!(
+                e.message.contains(&format!("unknown field `{stray}`")),
+                "{line}: {e}"
+            );
+        }
+        let e = parse_request(
+            r#"{"cmd":"excite","finger":0,"program":{"segments":[{"kind":"zap","v":0,"duration_s":1}]}}"#,
+        )
+        .unwrap_err();
+        assert!(e.message.contains("unknown variant `zap`"), "{e}");
+    }
+
+    #[test]
+    fn excite_is_checked_against_the_fingers_soft_limits() {
+        let cfg = crate::config::Config::embedded().unwrap();
+        let program = |margin_mm: f64| {
+            let mut p =
+                ValveProgram::relative(vec![crate::control::excite::ProgramSegment::Hold {
+                    v: 0.0,
+                    duration_s: 1.0,
+                }]);
+            p.margin_mm = margin_mm;
+            p
+        };
+        let cmd = |margin_mm| Command::Excite {
+            finger: 1,
+            program: program(margin_mm),
+        };
+        assert!(check_motion(&cmd(5.0), &cfg, |_| 30.0).is_ok());
+        let e = check_motion(&cmd(5.0), &cfg, |_| 2.0).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::Rejected);
+        assert!(
+            e.message
+                .contains("outside the program's window [5, 70] mm"),
+            "{e}"
+        );
+        let e = check_motion(&cmd(40.0), &cfg, |_| 30.0).unwrap_err();
+        assert!(
+            e.message.contains("program.margin_mm = 40.0") && e.message.contains("soft_min_mm"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -1758,6 +1943,7 @@ mod tests {
             r#"{"cmd":"stats"}"#,
             r#"{"cmd":"record","seconds":1}"#,
             r#"{"cmd":"debug_stall","ms":1}"#,
+            r#"{"cmd":"excite","finger":1,"program":{"segments":[{"kind":"hold","v":0.5,"duration_s":0.05}]}}"#,
         ];
         let mut seen = std::collections::BTreeSet::new();
         for line in valid {
@@ -1765,7 +1951,9 @@ mod tests {
             seen.insert(req.name());
             for stray in ["finger_typo", "path", "finger"] {
                 // `finger` is a real field of move, trajectory and reset.
-                if stray == "finger" && ["move", "trajectory", "reset"].contains(&req.name()) {
+                if stray == "finger"
+                    && ["move", "trajectory", "reset", "excite"].contains(&req.name())
+                {
                     continue;
                 }
                 let bad = format!("{},\"{stray}\":0}}", &line[..line.len() - 1]);
@@ -1779,7 +1967,7 @@ mod tests {
         }
         assert_eq!(
             seen.len(),
-            11,
+            12,
             "a command is missing from this test: {seen:?}"
         );
         // Inside the trajectory too.

@@ -18,7 +18,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 
 use super::api::{
     self, Ack, ApiError, Backend, Command, ErrorKind, FingerBoundCounts, FingerReport, LinkReport,
-    McuReport, RecordSummary, ReloadReport, RtReport, StatsReport, StatusReport,
+    McuReport, ProgramReport, RecordSummary, ReloadReport, RtReport, StatsReport, StatusReport,
 };
 use super::handles::{ServiceHandles, ServiceTask, ACK_TIMEOUT};
 use super::recording;
@@ -126,6 +126,10 @@ impl DaemonBackend {
                     reference: trajectory.to_reference(here),
                 }
             }
+            Command::Excite { finger, program } => EngineCommand::Excite {
+                finger: finger_id(*finger)?,
+                program: Box::new(program.clone()),
+            },
             Command::Estop => EngineCommand::EStop,
             Command::Reset { finger } => EngineCommand::Reset {
                 target: Self::target(*finger)?,
@@ -175,6 +179,11 @@ impl Backend for DaemonBackend {
                     stop_reaction: f.stop.map(|a| a.name().to_string()),
                     bound_exits: f.bound_exits,
                     bound_reopens: f.bound_reopens,
+                    program: (f.program_id != 0).then(|| ProgramReport {
+                        id: f.program_id,
+                        segment: f.program_segment,
+                        end: f.program_end.map(|e| e.name().to_string()),
+                    }),
                 }
             })
             .collect();
