@@ -7,7 +7,9 @@
 //! serial encoder/decoder over a `link::memory` pair and the MCU emulator (tests/common). A
 //! service thread meanwhile builds controllers and references (allocating, uncounted) and
 //! submits them in bursts — moves, grip/release, step and sequence references, retunes of every
-//! kind (bumpless and restarting), stats copies, e-stop and reset, requests past their deadline
+//! kind (bumpless and restarting), stats copies, e-stop and reset, open-loop valve programs
+//! (`excite`: pulses, ramps and chirps played to the end, aborted by the speed guard, refused
+//! outside their window, superseded), requests past their deadline
 //! (refused `Expired`, their heap payloads handed back) and test-hook stalls beyond one per cycle
 //! (refused) — and drains samples, events and hand-backs, as the daemon's non-RT side does.
 
@@ -17,6 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use common::{rig, sim_config};
+use tpgd::control::excite::{ProgramEnd, ProgramSegment, ValveProgram};
 use tpgd::control::{
     BoundExitPolicy, Controller, ControllerKind, FractionalMethod, Reference, Segment, SegmentShape,
 };
@@ -91,6 +94,8 @@ fn sixty_thousand_cycles_with_bursts_and_retunes_allocate_nothing() {
     let mut stalls_refused = 0u64;
     let mut stats_copies = 0u64;
     let mut following_errors = 0u64;
+    let mut programs_ended = std::collections::BTreeMap::<&str, u64>::new();
+    let mut programs_refused = 0u64;
     let mut burst = 0u64;
     let f = |i: u8| FingerId::new(i).unwrap();
     while !done.load(Ordering::Acquire) {
@@ -160,6 +165,43 @@ fn sixty_thousand_cycles_with_bursts_and_retunes_allocate_nothing() {
             },
             EngineCommand::release(cfg.gripper.release_mm),
         ];
+        // An open-loop program last, so that it plays until the next burst supersedes it: a
+        // short one that completes, a long one with a speed limit its pulse breaks, or one whose
+        // window the finger is outside of (refused, the program handed back).
+        let mut program = ValveProgram::relative(match burst % 3 {
+            0 => vec![
+                ProgramSegment::Hold {
+                    v: 0.3,
+                    duration_s: 0.002,
+                },
+                ProgramSegment::Ramp {
+                    from_v: 0.0,
+                    to_v: -0.2,
+                    duration_s: 0.002,
+                },
+                ProgramSegment::Chirp {
+                    centre_v: 0.0,
+                    amplitude_v: 0.2,
+                    f0_hz: 1.0,
+                    f1_hz: 20.0,
+                    duration_s: 0.004,
+                },
+            ],
+            _ => vec![ProgramSegment::Hold {
+                v: 1.5,
+                duration_s: 2.0,
+            }],
+        });
+        if burst % 3 == 1 {
+            program.max_speed_mm_s = 20.0;
+        }
+        if burst % 3 == 2 {
+            program.window_min_mm = Some(60.0);
+        }
+        requests.push(EngineCommand::Excite {
+            finger: f((burst % 3) as u8),
+            program: Box::new(program),
+        });
         if burst.is_multiple_of(13) {
             requests.push(EngineCommand::EStop);
             requests.push(EngineCommand::Move {
@@ -227,6 +269,17 @@ fn sixty_thousand_cycles_with_bursts_and_retunes_allocate_nothing() {
                     reason: RejectReason::StallAlreadyRan,
                     ..
                 } => stalls_refused += 1,
+                EngineEvent::Rejected {
+                    reason: RejectReason::OutsideWindow,
+                    ..
+                } => programs_refused += 1,
+                EngineEvent::ProgramEnded { end, .. } => {
+                    let k = match end {
+                        ProgramEnd::Fault(_) => "fault",
+                        e => e.name(),
+                    };
+                    *programs_ended.entry(k).or_default() += 1;
+                }
                 _ => {}
             }
         }
@@ -279,6 +332,17 @@ fn sixty_thousand_cycles_with_bursts_and_retunes_allocate_nothing() {
             .any(|f| f.bound_exits > 0 && f.bound_reopens > 0),
         "the run must leave the bound and re-open it: {:?}",
         status.fingers.map(|f| (f.bound_exits, f.bound_reopens))
+    );
+    println!("programs ended {programs_ended:?}, {programs_refused} refused outside their window");
+    for (end, at_least) in [("completed", 5), ("speed", 1), ("superseded", 1)] {
+        assert!(
+            programs_ended.get(end).copied().unwrap_or(0) >= at_least,
+            "open-loop programs ended `{end}`: {programs_ended:?}"
+        );
+    }
+    assert!(
+        programs_refused >= 5,
+        "programs refused: {programs_refused}"
     );
     assert_eq!(allocs, 0, "allocations on the RT thread");
     assert_eq!(frees, 0, "frees on the RT thread");
