@@ -11,6 +11,8 @@ pub mod daemon;
 /// `tpgd --demo`: the guided grip / release / step run, and a run's own record of samples and
 /// metrics (`--samples-csv`, `--metrics-json`).
 pub mod demo;
+/// `tpgctl identify`: the identification experiment through the running daemon (issue 12).
+pub mod identify;
 /// Where the log goes: natively to the journal under systemd, plain text elsewhere.
 pub mod logging;
 /// Non-real-time service side: API, reload, recorder, systemd notification.

@@ -131,6 +131,61 @@ enum Cmd {
         #[arg(long)]
         force: bool,
     },
+    /// Play an open-loop valve program on one finger and wait for its end (docs/api.md
+    /// "Open-loop valve programs").
+    Excite {
+        /// Finger index 0–2.
+        #[arg(long, short)]
+        finger: usize,
+        /// The program as JSON (docs/api.md), or @FILE to read it from FILE.
+        program: String,
+        /// Return at the acknowledgement instead of waiting for the end.
+        #[arg(long)]
+        no_wait: bool,
+    },
+    /// A bounded identification experiment on one finger, recorded at the loop rate to a CSV with
+    /// a FILE.json sidecar naming its segments (docs/operating.md "Identification").
+    ///
+    /// Closed-loop steps both ways at each --step-mm about --centre-mm, short open-loop valve
+    /// pulses of each --pulse-v both ways and an open-loop chirp about the finger's null, each
+    /// open-loop part guarded (window inside the soft limits, speed) and started from the centre.
+    /// Refused on a finger in a fault; any fault stops it, the finger left in its stop reaction.
+    /// The defaults take about 29 s.
+    Identify {
+        /// Finger index 0–2.
+        #[arg(long, short)]
+        finger: usize,
+        /// The CSV file to write (its segments go to FILE.json beside it).
+        #[arg(long)]
+        out: PathBuf,
+        /// Replace an existing --out file.
+        #[arg(long)]
+        force: bool,
+        /// Centre of the steps and start of the open-loop parts, mm.
+        #[arg(long, default_value_t = 37.5)]
+        centre_mm: f64,
+        /// Step amplitudes, mm (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "5,10,20")]
+        step_mm: Vec<f64>,
+        /// How long each step is held, s.
+        #[arg(long, default_value_t = 1.2)]
+        step_hold_s: f64,
+        /// Valve pulse heights from the null, V (comma-separated; each is pulsed both ways).
+        #[arg(long, value_delimiter = ',', default_value = "0.6,1.2")]
+        pulse_v: Vec<f64>,
+        /// Pulse length, s.
+        #[arg(long, default_value_t = 0.04)]
+        pulse_s: f64,
+        /// Chirp amplitude from the null, V (0: no chirp).
+        #[arg(long, default_value_t = 0.25)]
+        chirp_v: f64,
+        /// Chirp length, s (from 1 to 6 Hz).
+        #[arg(long, default_value_t = 4.0)]
+        chirp_s: f64,
+        /// Speed guard of the open-loop parts, mm/s.
+        #[arg(long, default_value_t = 400.0)]
+        max_speed_mm_s: f64,
+    },
     /// Plot a recorded CSV (position vs reference with the bound, valve output, pressures).
     Plot {
         /// The CSV written by `tpgctl record`.
@@ -276,6 +331,18 @@ fn run(cli: Cli) -> Result<(), Failure> {
         return plot(file, out, *force).map_err(Failure::Other);
     }
     let socket = socket_path(&cli);
+    if let Cmd::Identify { .. } = &cli.cmd {
+        return identify(&socket, &cli.cmd);
+    }
+    if let Cmd::Excite {
+        finger,
+        program,
+        no_wait,
+    } = &cli.cmd
+    {
+        check_finger(Some(*finger))?;
+        return excite(&socket, *finger, program, *no_wait);
+    }
     let (request, json) = match &cli.cmd {
         Cmd::Status(j) => (Request::Status {}, j.json),
         Cmd::Move {
@@ -312,7 +379,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Cmd::Reload(j) => (Request::Reload {}, j.json),
         Cmd::Stats { json, .. } => (Request::Stats {}, json.json),
         Cmd::Record { seconds, .. } => (Request::Record { seconds: *seconds }, false),
-        Cmd::Plot { .. } => unreachable!("handled above"),
+        Cmd::Plot { .. } | Cmd::Identify { .. } | Cmd::Excite { .. } => {
+            unreachable!("handled above")
+        }
     };
     // Before recording for seconds: refuse an --out that must not be written (a symlink, an
     // existing file without --force) and hold the temporary file it will be written to.
@@ -612,6 +681,156 @@ async fn record(
             "tpgd closed the connection before the recording ended (stopped or killed?)".into(),
         )),
         Err(e) => Err(keep(file, e.to_string())),
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime, Failure> {
+    Ok(tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?)
+}
+
+fn unreachable_or(e: ClientError) -> Failure {
+    match e {
+        e @ ClientError::Connect { .. } => Failure::Unreachable(e.into()),
+        e => Failure::Other(e.into()),
+    }
+}
+
+/// `excite`: sends the program, then polls `status` until its end (docs/api.md).
+fn excite(socket: &Path, finger: usize, program: &str, no_wait: bool) -> Result<(), Failure> {
+    let text = match program.strip_prefix('@') {
+        Some(file) => std::fs::read_to_string(file)
+            .with_context(|| format!("reading the program from {file}"))?,
+        None => program.to_string(),
+    };
+    let program: tpgd::control::excite::ValveProgram =
+        serde_json::from_str(&text).context("the program (docs/api.md \"excite\")")?;
+    let request = Request::Excite { finger, program };
+    request
+        .validate()
+        .map_err(|e| anyhow::anyhow!("the program: {e}"))?;
+    let rt = runtime()?;
+    let ack = match rt
+        .block_on(api::call(socket, &request))
+        .map_err(unreachable_or)?
+    {
+        Reply::Ack(a) => a,
+        Reply::Error(e) => return Err(anyhow::anyhow!("excite refused: {e}").into()),
+        other => return Err(anyhow::anyhow!("unexpected reply to excite: {other:?}").into()),
+    };
+    outln!(
+        "excite: started at cycle {} (request {})",
+        ack.cycle,
+        ack.id
+    );
+    if no_wait {
+        return Ok(());
+    }
+    loop {
+        let s = match rt
+            .block_on(api::call(socket, &Request::Status {}))
+            .map_err(unreachable_or)?
+        {
+            Reply::Status(s) => s,
+            other => return Err(anyhow::anyhow!("unexpected reply to status: {other:?}").into()),
+        };
+        let f = &s.fingers[finger];
+        if let Some(p) = f.program.as_ref().filter(|p| p.id == ack.id) {
+            if let Some(end) = &p.end {
+                outln!(
+                    "excite: {end} in segment {} at {} mm; finger {finger} now {}",
+                    p.segment,
+                    num(f.position_mm, 2),
+                    match &f.stop_reaction {
+                        Some(r) => format!("{} [{r}]", state_text(&f.state)),
+                        None => state_text(&f.state),
+                    }
+                );
+                return if end == "completed" {
+                    Ok(())
+                } else {
+                    Err(anyhow::anyhow!("the program was aborted: {end}").into())
+                };
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+fn identify(socket: &Path, cmd: &Cmd) -> Result<(), Failure> {
+    let Cmd::Identify {
+        finger,
+        out,
+        force,
+        centre_mm,
+        step_mm,
+        step_hold_s,
+        pulse_v,
+        pulse_s,
+        chirp_v,
+        chirp_s,
+        max_speed_mm_s,
+    } = cmd
+    else {
+        unreachable!("called for identify")
+    };
+    check_finger(Some(*finger))?;
+    let opts = tpgd::identify::IdentifyOptions {
+        finger: *finger,
+        centre_mm: *centre_mm,
+        step_amplitudes_mm: step_mm.clone(),
+        step_hold_s: *step_hold_s,
+        pulse_v: pulse_v.clone(),
+        pulse_s: *pulse_s,
+        chirp_v: *chirp_v,
+        chirp_s: *chirp_s,
+        max_speed_mm_s: *max_speed_mm_s,
+        ..Default::default()
+    };
+    opts.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let file = tpgd::service::outfile::OutputFile::create(out, *force)
+        .context("the identification's --out")?;
+    outln!(
+        "identify finger {finger}: about {:.0} s, recorded to {}",
+        opts.planned_s(),
+        out.display()
+    );
+    let rt = runtime()?;
+    let mut progress = |what: &str| outln!("  {what}");
+    match rt.block_on(tpgd::identify::run(socket, &opts, file, out, &mut progress)) {
+        Ok(sum) => {
+            let open: Vec<String> = sum
+                .sidecar
+                .segments
+                .iter()
+                .filter(|m| !m.closed_loop)
+                .map(|m| {
+                    format!(
+                        "{} {:+} V: {}",
+                        m.kind,
+                        m.v.unwrap_or(0.0),
+                        m.end.as_deref().unwrap_or("?")
+                    )
+                })
+                .collect();
+            outln!(
+                "done: {} rows over {:.1} s of experiment; segments in {}; open loop: {}",
+                sum.rows,
+                sum.experiment_s,
+                sum.sidecar_path.display(),
+                open.join(", ")
+            );
+            Ok(())
+        }
+        Err(tpgd::identify::IdentifyError::Client { source, during }) => {
+            Err(match unreachable_or(source) {
+                Failure::Unreachable(e) => Failure::Unreachable(e.context(during)),
+                Failure::Other(e) => Failure::Other(e.context(during)),
+            })
+        }
+        Err(e) => Err(anyhow::anyhow!("identify stopped: {e}").into()),
     }
 }
 
