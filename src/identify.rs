@@ -303,6 +303,11 @@ impl IdentifyOptions {
     }
 }
 
+/// `t_s` rounded to whole µs (the rows' clock is cycle × period; no float noise in the file).
+fn whole_us(t_s: f64) -> f64 {
+    (t_s * 1e6).round() / 1e6
+}
+
 /// The sidecar's path for the recording at `out`: `out` + `.json`.
 pub fn sidecar_path(out: &Path) -> PathBuf {
     let mut s = out.as_os_str().to_owned();
@@ -481,7 +486,7 @@ impl Experiment<'_> {
     /// Sends `request`; the cycle that applied it, as `t_s`.
     async fn send(&self, request: Request, during: &str) -> Result<f64, IdentifyError> {
         match api::call(self.socket, &request).await {
-            Ok(Reply::Ack(a)) => Ok(a.cycle as f64 * self.period_s),
+            Ok(Reply::Ack(a)) => Ok(whole_us(a.cycle as f64 * self.period_s)),
             Ok(Reply::Error(error)) => {
                 // A refusal because the finger faulted is that fault.
                 self.check(during).await?;
@@ -556,7 +561,7 @@ impl Experiment<'_> {
         self.marks.push(SegmentMark {
             kind,
             t0_s,
-            t1_s: s.t_s,
+            t1_s: whole_us(s.t_s),
             closed_loop: true,
             to_mm: Some(to_mm),
             v: None,
@@ -579,7 +584,7 @@ impl Experiment<'_> {
             program,
         };
         let (id, t0_s) = match api::call(self.socket, &request).await {
-            Ok(Reply::Ack(a)) => (a.id, a.cycle as f64 * self.period_s),
+            Ok(Reply::Ack(a)) => (a.id, whole_us(a.cycle as f64 * self.period_s)),
             Ok(Reply::Error(error)) => {
                 self.check(&during).await?;
                 return Err(IdentifyError::Api { during, error });
@@ -599,7 +604,7 @@ impl Experiment<'_> {
                 self.marks.push(SegmentMark {
                     kind,
                     t0_s,
-                    t1_s: s.t_s,
+                    t1_s: whole_us(s.t_s),
                     closed_loop: false,
                     to_mm: None,
                     v: Some(v),
