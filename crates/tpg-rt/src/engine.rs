@@ -775,7 +775,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                             command: EngineCommand::Excite { finger, program },
                             not_after_ns: None,
                         };
-                        return self.reject(req, reason);
+                        self.reject(req, reason);
                     }
                 }
             }
