@@ -155,6 +155,7 @@ enum Cmd {
         force: bool,
         #[command(flatten)]
         json: JsonFlag,
+    },
     /// Play an open-loop valve program on one finger and wait for its end (docs/api.md
     /// "Open-loop valve programs").
     Excite {
