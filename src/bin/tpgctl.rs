@@ -366,7 +366,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
     } = &cli.cmd
     {
         check_finger(*finger)?;
-        return check(&socket, *finger, *supply_kpa, config, out.as_deref(), *force, json.json);
+        return check(
+            &socket,
+            *finger,
+            *supply_kpa,
+            config,
+            out.as_deref(),
+            *force,
+            json.json,
+        );
     }
     if let Cmd::Identify { .. } = &cli.cmd {
         return identify(&socket, &cli.cmd);

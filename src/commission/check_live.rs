@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use crate::commission::checks::{
-    drive_program, finish_program, run_finger_check, CheckParams, CheckRig, CheckRunError, FingerCheck,
-    FingerFacts, Played,
+    drive_program, finish_program, run_finger_check, CheckParams, CheckRig, CheckRunError,
+    FingerCheck, FingerFacts, Played,
 };
 use crate::config::Config;
 use crate::control::excite::ValveProgram;
@@ -166,7 +166,12 @@ impl LiveRig {
             }
             if (x - x0).abs() >= travel_mm {
                 // Park (superseding the drive).
-                excite(&socket, i, drive_program(park_v, 0.001, (-1e6, 1e6), park_v)).await?;
+                excite(
+                    &socket,
+                    i,
+                    drive_program(park_v, 0.001, (-1e6, 1e6), park_v),
+                )
+                .await?;
                 break;
             }
             if start.elapsed().as_secs_f64() >= max_s {
@@ -174,9 +179,7 @@ impl LiveRig {
                 break;
             }
         }
-        let (reply, text) = record
-            .await
-            .map_err(|e| LiveError::Record(e.to_string()))?;
+        let (reply, text) = record.await.map_err(|e| LiveError::Record(e.to_string()))?;
         match reply? {
             Reply::Record(_) => {}
             Reply::Error(e) => {
