@@ -1421,3 +1421,200 @@ pub fn run_finger_check<R: CheckRig>(
     out.elapsed_s = rig.now_s() - t0;
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stats(setpoint_v: f64, moved_mm: f64, pa: f64, pb: f64) -> DriveStats {
+        DriveStats {
+            setpoint_v,
+            moved_mm,
+            max_kpa: pa.max(pb) + 100.0,
+            mean_pa_kpa: pa,
+            mean_pb_kpa: pb,
+            steady_samples: 200,
+        }
+    }
+
+    fn names(a: &DriveAnalysis) -> Vec<&'static str> {
+        a.problems.iter().map(CheckProblem::name).collect()
+    }
+
+    #[test]
+    fn the_decision_names_each_sign_and_refuses_without_margin() {
+        let p = CheckParams::default();
+        // Healthy: extending (upper) the cap side pushes harder; the averages balance ~0 kPa.
+        let up = stats(5.7, 20.0, 340.0, 370.0);
+        let down = stats(4.3, -20.0, 290.0, 385.0);
+        let a = analyse_drives(0, up, down, 1, false, &p);
+        assert!(a.problems.is_empty(), "{:?}", a.problems);
+        let s = a.signs.unwrap();
+        assert_eq!((s.wiring, s.sensors, s.encoder), (1, 1, 1));
+        // The same finger with the channels exchanged.
+        let sw = |d: DriveStats| DriveStats {
+            mean_pa_kpa: d.mean_pb_kpa,
+            mean_pb_kpa: d.mean_pa_kpa,
+            ..d
+        };
+        assert_eq!(
+            names(&analyse_drives(0, sw(up), sw(down), 1, false, &p)),
+            ["swapped_sensors"]
+        );
+        // Encoder inverted: the motion signs flip, the pressures do not.
+        let neg = |d: DriveStats| DriveStats {
+            moved_mm: -d.moved_mm,
+            ..d
+        };
+        let a = analyse_drives(0, neg(up), neg(down), 1, false, &p);
+        assert_eq!(names(&a), ["encoder_reversed"]);
+        assert!(a.problems[0].to_string().contains("encoder.invert = true"));
+        // Valve reversed: the upper setpoint retracts (its pressures are the lower's).
+        let up_r = DriveStats {
+            setpoint_v: 5.7,
+            ..down
+        };
+        let down_r = DriveStats {
+            setpoint_v: 4.3,
+            ..up
+        };
+        let a = analyse_drives(0, up_r, down_r, 1, false, &p);
+        assert_eq!(names(&a), ["reversed_valve_sign"]);
+        assert!(a.problems[0].to_string().contains("valve_sign = -1"));
+        // …and a config that already says -1 passes.
+        assert!(analyse_drives(0, up_r, down_r, -1, false, &p)
+            .problems
+            .is_empty());
+        // No margin between the assignments: ambiguous, no decision.
+        let a = analyse_drives(
+            0,
+            stats(5.7, 20.0, 300.0, 300.0),
+            stats(4.3, -20.0, 290.0, 290.0),
+            1,
+            false,
+            &p,
+        );
+        assert_eq!(names(&a), ["sensors_ambiguous"]);
+        assert!(a.signs.is_none());
+        // Same direction both ways; no motion; no steady travel.
+        assert_eq!(
+            names(&analyse_drives(0, up, neg(down), 1, false, &p)),
+            ["not_reversing"]
+        );
+        assert_eq!(
+            names(&analyse_drives(
+                0,
+                up,
+                DriveStats {
+                    moved_mm: 0.1,
+                    ..down
+                },
+                1,
+                false,
+                &p
+            )),
+            ["no_motion"]
+        );
+        assert_eq!(
+            names(&analyse_drives(
+                0,
+                DriveStats {
+                    steady_samples: 3,
+                    ..up
+                },
+                down,
+                1,
+                false,
+                &p
+            )),
+            ["no_steady_travel"]
+        );
+        // No pressure at all: only "no supply", whatever the motion.
+        let flat = |d: DriveStats| DriveStats { max_kpa: 5.0, ..d };
+        assert_eq!(
+            names(&analyse_drives(0, flat(up), flat(down), 1, false, &p)),
+            ["no_supply"]
+        );
+    }
+
+    #[test]
+    fn a_stop_reading_gives_the_vented_zero_and_the_supply_scale() {
+        let cal = PressureSensorParams {
+            kpa_per_v: 100.0,
+            zero_v: 0.0,
+        };
+        // Sensor A reads 12 kPa vented (its zero is 0.12 V), B reads 570 kPa at a 600 kPa supply.
+        let r = StopReading {
+            pa_kpa: 12.0,
+            pb_kpa: 570.0,
+            samples: 300,
+        };
+        let (a, b) = r.corrections(600.0, &cal, &cal);
+        assert!((a.zero_v.unwrap() - 0.12).abs() < 1e-12 && a.kpa_per_v.is_none());
+        assert!((b.kpa_per_v.unwrap() - 600.0 * 100.0 / 570.0).abs() < 1e-9 && b.zero_v.is_none());
+        // The corrected calibration reads the truth: 0 vented, 600 at supply.
+        let a_new = (12.0 / 100.0 + 0.0 - a.zero_v.unwrap()) * 100.0;
+        let b_new = (570.0 / 100.0) * b.kpa_per_v.unwrap();
+        assert!(a_new.abs() < 1e-9 && (b_new - 600.0).abs() < 1e-9);
+        // Swapped roles when A is the high one.
+        let (a, b) = StopReading {
+            pa_kpa: 590.0,
+            pb_kpa: 2.0,
+            samples: 300,
+        }
+        .corrections(600.0, &cal, &cal);
+        assert!(a.kpa_per_v.is_some() && b.zero_v.is_some());
+        assert_eq!(median(&[3.0, 1.0, 2.0, f64::NAN]), 2.0);
+    }
+
+    #[test]
+    fn the_fragment_is_finger_tables_in_order_with_the_measured_keys() {
+        let check = FingerCheck {
+            finger: 1,
+            drives: None,
+            null: Some(NullEstimate {
+                null_v: 4.8123,
+                band_lo_v: 4.8,
+                band_hi_v: 4.82,
+                probes: 10,
+            }),
+            stop: None,
+            pressure_a: Some(SensorCorrection {
+                zero_v: Some(0.05),
+                kpa_per_v: None,
+                vented_kpa: Some(5.0),
+                supply_reading_kpa: None,
+            }),
+            pressure_b: None,
+            problems: vec![],
+            notes: vec![],
+            elapsed_s: 1.0,
+        };
+        let text = fragment_toml(3, &[check]);
+        let t: toml::Table = toml::from_str(&text).unwrap();
+        let f = t["finger"].as_array().unwrap();
+        assert_eq!(f.len(), 3);
+        assert!(f[0].as_table().unwrap().is_empty() && f[2].as_table().unwrap().is_empty());
+        assert_eq!(f[1]["stop"]["null_v"].as_float(), Some(4.8123));
+        assert_eq!(
+            f[1]["calibration"]["pressure_a"]["zero_v"].as_float(),
+            Some(0.05)
+        );
+        assert!(f[1]["calibration"].get("pressure_b").is_none());
+    }
+
+    #[test]
+    fn options_are_checked_by_name() {
+        let bad = CheckParams {
+            supply_kpa: 0.0,
+            ..CheckParams::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().path, "supply_kpa");
+        let bad = CheckParams {
+            drive_v: 5.0,
+            ..CheckParams::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().path, "drive_v");
+        CheckParams::default().validate().unwrap();
+    }
+}
