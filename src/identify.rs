@@ -371,6 +371,14 @@ pub async fn run(
         recording.abort();
         return Err(err);
     }
+    if recording.is_finished() {
+        // Its rows end before the experiment did: the sidecar would name parts not recorded.
+        let _ = recording.await;
+        return Err(IdentifyError::Record(format!(
+            "the experiment outlasted its {seconds:.1} s recording (a loaded machine, slow \
+             answers): the recording ends first and no sidecar was written; try again or shorten it"
+        )));
+    }
     let rows = match recording.await {
         Ok(r) => r?,
         Err(j) => return Err(IdentifyError::Record(j.to_string())),
