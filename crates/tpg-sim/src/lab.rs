@@ -18,10 +18,12 @@
 //!
 //! Submodules: [`preset`] (the TOML schema), [`run`] (one closed-loop run), [`report`] (CSV,
 //! tables, claims), [`tune`] (the robust tuner), [`ensemble`] (plant draws around the nominal
-//! plant) and [`robustness`] (`tpg-sim robustness`); the figures are drawn by [`crate::plots`],
+//! plant), [`robustness`] (`tpg-sim robustness`) and [`plant_tune`] (`tpg-sim tune --plant`: one
+//! finger tuned on a fitted plant, the daemon's config fragment); the figures are drawn by [`crate::plots`],
 //! the module the daemon's demo and `tpgctl plot` use too.
 
 pub mod ensemble;
+pub mod plant_tune;
 pub mod preset;
 pub mod report;
 pub mod robustness;

@@ -347,6 +347,19 @@ impl<'a> Objective<'a> {
             .iter()
             .map(|d| d.apply(preset))
             .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self::with_plants(preset, entry, plants, on_eval))
+    }
+
+    /// The objective for `entry` of `preset` scored on the given `plants` (presets differing from
+    /// `preset` in their plant, sensors and noise seed) instead of the `[tune.ensemble]` draws:
+    /// an ensemble from another source, e.g. the fitted plant's uncertainty
+    /// ([`super::plant_tune`]). Empty: the nominal plant alone.
+    pub fn with_plants(
+        preset: &'a Preset,
+        entry: &'a ControllerEntry,
+        plants: Vec<Preset>,
+        on_eval: &'a (dyn Fn(usize) + Sync),
+    ) -> Self {
         let names = preset
             .tune
             .bounds
@@ -361,7 +374,7 @@ impl<'a> Objective<'a> {
             .filter(|(_, s)| entry.runs_in(&s.name))
             .map(|(i, _)| i)
             .collect();
-        Ok(Self {
+        Self {
             preset,
             plants,
             entry,
@@ -370,7 +383,7 @@ impl<'a> Objective<'a> {
             evaluations: AtomicUsize::new(0),
             ticks: AtomicU64::new(0),
             on_eval,
-        })
+        }
     }
 
     /// The searched parameter names, in vector order.
@@ -502,6 +515,23 @@ pub fn tune_entry(
     entry_index: usize,
     on_eval: &(dyn Fn(usize) + Sync),
 ) -> Result<TuneResult, LabError> {
+    let e = &preset.tune.ensemble;
+    let plants = e
+        .draws(e.seed, e.count)
+        .iter()
+        .map(|d| d.apply(preset))
+        .collect::<Result<Vec<_>, _>>()?;
+    tune_entry_on(preset, entry_index, &plants, on_eval)
+}
+
+/// [`tune_entry`] on the given `plants` instead of the `[tune.ensemble]` draws (see
+/// [`Objective::with_plants`]); the preset's budget, seed, objective, bounds and risk apply.
+pub fn tune_entry_on(
+    preset: &Preset,
+    entry_index: usize,
+    plants: &[Preset],
+    on_eval: &(dyn Fn(usize) + Sync),
+) -> Result<TuneResult, LabError> {
     let started = std::time::Instant::now();
     let entry = preset
         .controllers
@@ -511,7 +541,7 @@ pub fn tune_entry(
             reason: format!("no controller number {entry_index}"),
         })?;
     let cfg = &preset.tune;
-    let objective = Objective::new(preset, entry, on_eval)?;
+    let objective = Objective::with_plants(preset, entry, plants.to_vec(), on_eval);
     let names = objective.names().to_vec();
     if names.is_empty() {
         return Err(LabError::Invalid {
@@ -598,8 +628,8 @@ pub fn tune_entry(
     };
     // Re-evaluate the winner for its parts (quietly).
     let quiet = |_: usize| {};
-    let tuned =
-        Objective::new(preset, &tuned_entry, &quiet)?.parts(&read(&tuned_entry.params, &names));
+    let tuned = Objective::with_plants(preset, &tuned_entry, plants.to_vec(), &quiet)
+        .parts(&read(&tuned_entry.params, &names));
     Ok(TuneResult {
         best: names.iter().cloned().zip(best_x).collect(),
         entry: tuned_entry,
