@@ -37,6 +37,9 @@
 //!   sign or safe output, the simulator) → "needs restart": reported, not applied, while the rest
 //!   still applies.
 
+/// Config fragments proposed by tools (`tpg-sim tune --plant`, `tpgctl commission`), merged
+/// into a configuration file.
+pub mod fragment;
 /// The command-line overrides (`--sim`, `--socket`, `--rt-priority`, `--rt-cpu`).
 pub mod overrides;
 

@@ -4,7 +4,7 @@
 //! predicted step and sine response and the daemon's config fragment.
 //!
 //! **The ensemble.** Plant j (seed S) is the fitted plant with every fitted parameter drawn from
-//! its N(value, (k·σ)²), clipped to its valid range ([`FittedPlant::sample`](crate::fitted)),
+//! its N(value, (k·σ)²), clipped to its valid range ([`FittedPlant::sample_with_sensors`]),
 //! k = [`FittedEnsemble::sigma_scale`]; the parameters the fit says nothing about keep the robust
 //! ensemble's usual spread (`[tune.ensemble]` of the base preset: supply, friction, mass, load,
 //! valve null, sensor noise ×[1, max], extra delay ticks), each dimension the fit covers set to
@@ -41,7 +41,7 @@ use super::ensemble::EnsembleConfig;
 use super::robustness::{limit_cycle, IAE_FACTOR, INSIDE_SHARE};
 use super::tune::{apply, kind_name, read, tune_entry_on, TuneResult};
 use super::{run_one, ControllerEntry, LabError, Preset};
-use crate::{PlantParams, SensorParams};
+use crate::fitted::FittedPlant;
 use tpg_control::finger::FingerConfig;
 use tpg_control::record::SampleRecord;
 use tpg_control::{ControllerParams, Metrics};
@@ -136,18 +136,43 @@ impl Budget {
     }
 }
 
-/// Where the ensemble's plants come from: the fitted plant, its uncertainty, and the spread kept
-/// for what the fit does not cover.
-pub struct FittedEnsemble<'a> {
-    /// The fitted plant and sensors (the ensemble's centre; the prediction's plant).
-    pub nominal: (PlantParams, SensorParams),
-    /// Draws one plant and its sensors around the centre (σ already scaled).
-    pub sample: &'a (dyn Fn(&mut rand_pcg::Pcg64Mcg) -> (PlantParams, SensorParams) + Sync),
-    /// The dotted keys the fit covers (`gas.supply_gauge_kpa`, `sensors.pressure_rise_ms`):
-    /// their `[tune.ensemble]` spread is switched off.
-    pub fitted_keys: BTreeSet<String>,
-    /// Factor on the fit's σ used by `sample` (for the record; 1 = the fit's own).
+/// Where the ensemble's plants come from: the fitted plant with its σ scaled, and the spread
+/// kept for what the fit does not cover.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FittedEnsemble {
+    /// The fitted plant, every `[[parameter]] sigma` multiplied by `sigma_scale`.
+    pub fitted: FittedPlant,
+    /// Factor on the fit's σ (1 = the fit's own).
     pub sigma_scale: f64,
+}
+
+impl FittedEnsemble {
+    /// The ensemble around `fitted` with its σ × `sigma_scale` (finite, ≥ 0; `--sigma-scale`).
+    pub fn new(fitted: &FittedPlant, sigma_scale: f64) -> Result<Self, PlantTuneError> {
+        if !(sigma_scale.is_finite() && (0.0..=100.0).contains(&sigma_scale)) {
+            return Err(invalid(
+                "--sigma-scale",
+                format!("{sigma_scale}: expected a factor in [0, 100] on the fit's sigmas"),
+            ));
+        }
+        let mut fitted = fitted.clone();
+        for p in &mut fitted.parameters {
+            p.sigma *= sigma_scale;
+        }
+        Ok(Self {
+            fitted,
+            sigma_scale,
+        })
+    }
+
+    /// The dotted keys the fit covers (`gas.supply_gauge_kpa`, `sensors.pressure_rise_ms`).
+    pub fn fitted_keys(&self) -> BTreeSet<String> {
+        self.fitted
+            .parameters
+            .iter()
+            .map(|p| p.key.clone())
+            .collect()
+    }
 }
 
 /// The `[tune.ensemble]` dimension ↔ the plant key it varies (module docs of
@@ -196,10 +221,10 @@ fn plant_rng(seed: u64, index: usize) -> rand_pcg::Pcg64Mcg {
 }
 
 /// `base` (scenarios, finger, tuner settings) on the fitted centre plant.
-pub fn on_nominal(base: &Preset, ensemble: &FittedEnsemble<'_>) -> Result<Preset, LabError> {
+pub fn on_nominal(base: &Preset, ensemble: &FittedEnsemble) -> Result<Preset, LabError> {
     let mut p = base.clone();
-    p.plant = ensemble.nominal.0.clone();
-    p.sensors = ensemble.nominal.1.clone();
+    p.plant = ensemble.fitted.plant.clone();
+    p.sensors = ensemble.fitted.sensors.clone();
     p.plant
         .validate()
         .map_err(|e| LabError::Sim(e.prefixed("plant")))?;
@@ -212,16 +237,16 @@ pub fn on_nominal(base: &Preset, ensemble: &FittedEnsemble<'_>) -> Result<Preset
 /// (`[tune.ensemble]`), applied only where the fit says nothing.
 pub fn fitted_plants(
     base: &Preset,
-    ensemble: &FittedEnsemble<'_>,
+    ensemble: &FittedEnsemble,
     spread: &EnsembleConfig,
     seed: u64,
     count: usize,
 ) -> Result<Vec<Preset>, LabError> {
-    let rest = residual_spread(spread, &ensemble.fitted_keys);
+    let rest = residual_spread(spread, &ensemble.fitted_keys());
     (0..count)
         .map(|j| {
             let mut rng = plant_rng(seed, j);
-            let (plant, sensors) = (ensemble.sample)(&mut rng);
+            let (plant, sensors) = ensemble.fitted.sample_with_sensors(&mut rng);
             let mut p = base.clone();
             p.plant = plant;
             p.sensors = sensors;
@@ -266,7 +291,7 @@ impl Default for PlantTuneOptions {
 /// entry, the finger's current controller, running every scenario.
 pub fn tuning_preset(
     base: &Preset,
-    ensemble: &FittedEnsemble<'_>,
+    ensemble: &FittedEnsemble,
     finger: &FingerConfig,
     options: &PlantTuneOptions,
 ) -> Result<Preset, PlantTuneError> {
@@ -607,6 +632,8 @@ pub struct PlantTuneOutcome {
     pub seed: u64,
     /// Factor on the fit's σ.
     pub sigma_scale: f64,
+    /// The share of validation plants that must pass for a fragment.
+    pub min_pass: f64,
     /// Wall time of the whole run (search, validation, prediction), s.
     pub wall_s: f64,
 }
@@ -624,11 +651,12 @@ fn round_sig(v: f64, digits: i32) -> f64 {
 /// Tunes the finger on the fitted ensemble, validates the result on other plants of the same
 /// distribution and predicts current and proposed gains on the fitted plant (module docs).
 /// `finger` is the finger's daemon configuration (its controller is the starting point and the
-/// kind tuned). Refuses ([`PlantTuneError::Refused`]) when validation passes less than
-/// `options.min_pass`.
+/// kind tuned). The outcome is returned whatever the validation says: [`PlantTuneOutcome::accept`]
+/// and [`PlantTuneOutcome::fragment`] refuse ([`PlantTuneError::Refused`]) when it passes less
+/// than `options.min_pass`.
 pub fn tune_on_fitted(
     base: &Preset,
-    ensemble: &FittedEnsemble<'_>,
+    ensemble: &FittedEnsemble,
     finger: &FingerConfig,
     options: &PlantTuneOptions,
     on_eval: &(dyn Fn(usize) + Sync),
@@ -672,9 +700,12 @@ pub fn tune_on_fitted(
     let plants = fitted_plants(&preset, ensemble, spread, options.seed, b.plants)?;
     let tune = tune_entry_on(&preset, 0, &plants, on_eval)?;
     let names: Vec<String> = tune.best.iter().map(|(n, _)| n.clone()).collect();
+    // A value the search moved is rounded for a readable config; one it kept stays exact, so
+    // the fragment does not "change" it.
     let rounded: Vec<f64> = read(&tune.entry.params, &names)
         .into_iter()
-        .map(|v| round_sig(v, 6))
+        .zip(read(&finger.controller, &names))
+        .map(|(v, was)| if v == was { v } else { round_sig(v, 6) })
         .collect();
     let proposed = apply(&tune.entry.params, &names, &rounded);
     proposed
@@ -699,7 +730,7 @@ pub fn tune_on_fitted(
         &preset,
         &[("current", &finger.controller), ("proposed", &proposed)],
     )?;
-    let outcome = PlantTuneOutcome {
+    Ok(PlantTuneOutcome {
         finger: options.finger,
         current: finger.controller.clone(),
         proposed,
@@ -709,19 +740,9 @@ pub fn tune_on_fitted(
         budget: b,
         seed: options.seed,
         sigma_scale: ensemble.sigma_scale,
+        min_pass: options.min_pass,
         wall_s: started.elapsed().as_secs_f64(),
-    };
-    if outcome.validation.pass_rate() < options.min_pass {
-        return Err(PlantTuneError::Refused {
-            finger: options.finger,
-            passed: outcome.validation.passed(),
-            plants: outcome.validation.plants.len(),
-            seed: options.validation_seed,
-            min_pass: options.min_pass,
-            reasons: outcome.validation.reasons(4),
-        });
-    }
-    Ok(outcome)
+    })
 }
 
 /// Flattens a TOML value into dotted keys → leaf values.
@@ -852,6 +873,9 @@ impl PlantTuneOutcome {
             v.pass_rate() * 100.0,
             v.scenarios.join(" + "),
         );
+        if v.passed() < v.plants.len() {
+            s.push_str(&format!("Validation failures: {}.\n", v.reasons(4)));
+        }
         for (name, _) in &self.prediction.scenarios {
             let (Some(a), Some(b)) = (
                 self.prediction.run(name, "current"),
@@ -882,8 +906,31 @@ impl PlantTuneOutcome {
         s
     }
 
-    /// The config fragment for the daemon ([`fragment_toml`]) headed by [`Self::summary`].
-    pub fn fragment(&self, plant_origin: &str) -> Result<String, LabError> {
-        fragment_toml(self.finger, &self.changes()?, &self.summary(plant_origin))
+    /// Ok when the proposed gains passed validation on at least `min_pass` of the plants, else
+    /// [`PlantTuneError::Refused`] naming the failures.
+    pub fn accept(&self) -> Result<(), PlantTuneError> {
+        let v = &self.validation;
+        if v.pass_rate() >= self.min_pass {
+            return Ok(());
+        }
+        Err(PlantTuneError::Refused {
+            finger: self.finger,
+            passed: v.passed(),
+            plants: v.plants.len(),
+            seed: v.seed,
+            min_pass: self.min_pass,
+            reasons: v.reasons(4),
+        })
+    }
+
+    /// The config fragment for the daemon ([`fragment_toml`]) headed by [`Self::summary`];
+    /// refused unless [`Self::accept`].
+    pub fn fragment(&self, plant_origin: &str) -> Result<String, PlantTuneError> {
+        self.accept()?;
+        Ok(fragment_toml(
+            self.finger,
+            &self.changes()?,
+            &self.summary(plant_origin),
+        )?)
     }
 }
