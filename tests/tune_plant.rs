@@ -88,7 +88,10 @@ fn the_fragment_merges_into_the_default_config_and_changes_only_that_fingers_con
         merged.matches(comment).count(),
         DEFAULT_CONFIG_TOML.matches(comment).count()
     );
-    assert!(merged.matches("[[finger]]").count() == 3);
+    assert_eq!(
+        merged.matches("\n[[finger]]\n").count(),
+        DEFAULT_CONFIG_TOML.matches("\n[[finger]]\n").count()
+    );
 }
 
 #[test]
