@@ -150,7 +150,15 @@ fn main() -> anyhow::Result<()> {
     );
     println!(
         "{:<30} {:>9} {:>9} {:>9} {:>7}  {:>7} {:>7}  {:>6} {:>6}",
-        "true plant", "IAE dflt", "IAE (a)", "IAE (b)", "(b)/(a)", "pass a", "pass b", "wall a", "wall b"
+        "true plant",
+        "IAE dflt",
+        "IAE (a)",
+        "IAE (b)",
+        "(b)/(a)",
+        "pass a",
+        "pass b",
+        "wall a",
+        "wall b"
     );
     let mut ratios = Vec::new();
     for (i, (name, plant, sensors)) in true_plants().into_iter().enumerate() {

@@ -57,7 +57,10 @@ fn the_fragment_merges_into_the_default_config_and_changes_only_that_fingers_con
     let keys: Vec<&str> = changes.iter().map(|(k, _)| k.as_str()).collect();
     assert_eq!(keys, ["ac_ppf.t0_s", "fopid.ki", "fopid.kp"]);
     let text = fragment_toml(1, &changes, "Proposed by a test.\nSecond line.").unwrap();
-    assert!(text.starts_with("# Proposed by a test.\n# Second line.\n"), "{text}");
+    assert!(
+        text.starts_with("# Proposed by a test.\n# Second line.\n"),
+        "{text}"
+    );
     let (merged, config) =
         fragment::check(DEFAULT_CONFIG_TOML, EMBEDDED_ORIGIN, &text, "fragment.toml").unwrap();
     // The daemon's view: finger 1 runs the proposed controller, the others are untouched.
@@ -112,13 +115,8 @@ fn a_key_the_base_file_does_not_write_is_added_under_the_right_finger() {
 #[test]
 fn bad_fragments_are_refused_naming_the_key() {
     let out_of_range = "[[finger]]\n[[finger]]\n[finger.controller.fopid]\nkp = -1.0\n";
-    let err = fragment::check(
-        DEFAULT_CONFIG_TOML,
-        EMBEDDED_ORIGIN,
-        out_of_range,
-        "f.toml",
-    )
-    .unwrap_err();
+    let err =
+        fragment::check(DEFAULT_CONFIG_TOML, EMBEDDED_ORIGIN, out_of_range, "f.toml").unwrap_err();
     assert!(matches!(err, FragmentError::Config { .. }), "{err}");
     assert!(
         err.to_string().contains("finger[1].controller.fopid.kp"),
@@ -128,12 +126,18 @@ fn bad_fragments_are_refused_naming_the_key() {
     let err = fragment::merge(DEFAULT_CONFIG_TOML, EMBEDDED_ORIGIN, other_table, "f.toml")
         .unwrap_err()
         .to_string();
-    assert_eq!(err, "f.toml: rt: a config fragment holds only [[finger]] tables");
+    assert_eq!(
+        err,
+        "f.toml: rt: a config fragment holds only [[finger]] tables"
+    );
     let four = "[[finger]]\n[[finger]]\n[[finger]]\n[[finger]]\n";
     let err = fragment::merge(DEFAULT_CONFIG_TOML, EMBEDDED_ORIGIN, four, "f.toml")
         .unwrap_err()
         .to_string();
-    assert!(err.starts_with("f.toml: finger[3]: 4 [[finger]] tables"), "{err}");
+    assert!(
+        err.starts_with("f.toml: finger[3]: 4 [[finger]] tables"),
+        "{err}"
+    );
     let unknown = "[[finger]]\n[finger.controller]\nkp = 1.0\n";
     let err = fragment::check(DEFAULT_CONFIG_TOML, EMBEDDED_ORIGIN, unknown, "f.toml")
         .unwrap_err()
@@ -189,7 +193,10 @@ fn the_cli_names_a_missing_plant_file_a_bad_finger_and_a_missing_out() {
             .arg(&missing)
             .arg("--out")
             .arg(&out),
-        &format!("--config: {}: cannot read the configuration", missing.display()),
+        &format!(
+            "--config: {}: cannot read the configuration",
+            missing.display()
+        ),
     );
     assert!(!out.exists());
 }
@@ -244,8 +251,15 @@ fn the_cli_refuses_failing_gains_and_writes_a_fragment_for_passing_ones() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&run.stdout);
-    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
-    assert!(stdout.contains("Validated on 3 other plants (seed 1001)"), "{stdout}");
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        stdout.contains("Validated on 3 other plants (seed 1001)"),
+        "{stdout}"
+    );
     assert!(stdout.contains("step-0s    proposed"), "{stdout}");
     assert!(plots.join("displacement-sine-0s.png").exists());
     let text = std::fs::read_to_string(&out).unwrap();

@@ -113,7 +113,12 @@ enum Command {
         #[arg(long)]
         preset: Option<String>,
         /// Which kind to tune (without --plant; with it, the finger's configured kind).
-        #[arg(long, value_enum, required_unless_present = "plant", conflicts_with = "plant")]
+        #[arg(
+            long,
+            value_enum,
+            required_unless_present = "plant",
+            conflicts_with = "plant"
+        )]
         controller: Option<Kind>,
         /// Directory of the named presets.
         #[arg(long, default_value = lab::DEFAULT_PRESET_DIR)]
@@ -273,10 +278,15 @@ fn tune_plant(
     println!("{}", outcome.summary(&origin));
     println!("{}", outcome.prediction.table());
     if let Some(dir) = &a.plots {
-        let files = outcome
-            .prediction
-            .write_plots(dir, &format!("finger {finger}, predicted on the fitted plant"))?;
-        println!("predicted responses: {} PNGs in {}", files.len(), dir.display());
+        let files = outcome.prediction.write_plots(
+            dir,
+            &format!("finger {finger}, predicted on the fitted plant"),
+        )?;
+        println!(
+            "predicted responses: {} PNGs in {}",
+            files.len(),
+            dir.display()
+        );
     }
     let fragment = outcome.fragment(&origin)?;
     let out_origin = out.display().to_string();

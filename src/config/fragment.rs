@@ -150,9 +150,7 @@ pub fn merge(
     let frag = parse(fragment, fragment_origin)?;
     let tables = finger_tables(&frag, fragment_origin)?;
     let mut doc = parse(base, base_origin)?;
-    let fingers = doc
-        .get_mut("finger")
-        .and_then(Item::as_array_of_tables_mut);
+    let fingers = doc.get_mut("finger").and_then(Item::as_array_of_tables_mut);
     let Some(fingers) = fingers else {
         return Err(FragmentError::Shape {
             origin: base_origin.to_string(),

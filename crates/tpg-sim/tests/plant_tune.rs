@@ -88,9 +88,14 @@ fn the_ensemble_is_centred_on_the_fitted_plant_with_the_fits_spread() {
         }
         // What the fit says nothing about keeps the robust ensemble's spread: sensor noise
         // ×[1, 2] and one extra tick of delay.
-        let noise: Vec<f64> = plants.iter().map(|p| p.sensors.pressure_noise_kpa).collect();
+        let noise: Vec<f64> = plants
+            .iter()
+            .map(|p| p.sensors.pressure_noise_kpa)
+            .collect();
         let base_noise = fitted.sensors.pressure_noise_kpa;
-        assert!(noise.iter().all(|v| (base_noise..=2.0 * base_noise).contains(v)));
+        assert!(noise
+            .iter()
+            .all(|v| (base_noise..=2.0 * base_noise).contains(v)));
         assert!(noise.iter().any(|v| *v > 1.8 * base_noise));
         let delays: BTreeSet<u32> = plants.iter().map(|p| p.sensors.delay_ticks).collect();
         assert_eq!(
@@ -131,7 +136,9 @@ fn the_fitted_keys_switch_off_their_robust_spread_only() {
     assert_eq!(rest.extra_delay_ticks, spread.extra_delay_ticks);
     // A fit without the supply keeps the supply's ±10 %.
     let mut partial = fitted.clone();
-    partial.parameters.retain(|p| p.key != "gas.supply_gauge_kpa");
+    partial
+        .parameters
+        .retain(|p| p.key != "gas.supply_gauge_kpa");
     let e = FittedEnsemble::new(&partial, 1.0).unwrap();
     assert_eq!(
         residual_spread(&spread, &e.fitted_keys()).supply_rel,
@@ -182,7 +189,10 @@ fn bad_options_are_refused_naming_the_option() {
             .to_string();
         assert!(err.starts_with(what), "{err}");
     }
-    let err = FittedEnsemble::new(&fitted, -1.0).err().unwrap().to_string();
+    let err = FittedEnsemble::new(&fitted, -1.0)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.starts_with("--sigma-scale: -1"), "{err}");
 }
 
@@ -209,16 +219,25 @@ fn gains_that_fail_validation_are_refused_with_the_reasons() {
         ..PlantTuneOptions::default()
     };
     let outcome = tune_on_fitted(&base, &e, &finger, &options, &|_| {}).unwrap();
-    assert!(outcome.validation.pass_rate() < 0.9, "{:?}", outcome.validation);
+    assert!(
+        outcome.validation.pass_rate() < 0.9,
+        "{:?}",
+        outcome.validation
+    );
     let err = outcome.fragment("plant.toml").err().unwrap();
     assert!(matches!(err, PlantTuneError::Refused { .. }), "{err}");
     let text = err.to_string();
     assert!(
-        text.starts_with("refusing to write a config fragment for finger 0: the tuned gains pass on"),
+        text.starts_with(
+            "refusing to write a config fragment for finger 0: the tuned gains pass on"
+        ),
         "{text}"
     );
     // The reasons name the plant and the scenario (a fault, a limit cycle or the bound).
-    assert!(text.contains("plant 0: step-0s") || text.contains("plant 0: sine-0s"), "{text}");
+    assert!(
+        text.contains("plant 0: step-0s") || text.contains("plant 0: sine-0s"),
+        "{text}"
+    );
     assert!(outcome.accept().is_err());
 }
 

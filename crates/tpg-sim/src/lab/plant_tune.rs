@@ -392,7 +392,12 @@ impl Validation {
 }
 
 /// Why one run fails the validation rule (module docs), or None.
-fn run_failure(preset: &Preset, scenario: usize, entry: &ControllerEntry, nominal_iae: f64) -> Result<(f64, Vec<String>), LabError> {
+fn run_failure(
+    preset: &Preset,
+    scenario: usize,
+    entry: &ControllerEntry,
+    nominal_iae: f64,
+) -> Result<(f64, Vec<String>), LabError> {
     let r = run_one(preset, scenario, entry, true)?;
     let name = &preset.scenarios[scenario].name;
     let period_s = preset.period_s();
@@ -549,11 +554,17 @@ impl Prediction {
     pub fn table(&self) -> String {
         let mut out = format!(
             "{:<10} {:<9} {:>9} {:>10} {:>9} {:>10} {:>8}  {}\n",
-            "scenario", "gains", "IAE mm*s", "overshoot", "settle s", "max |e|/rho", "inside", "fault"
+            "scenario",
+            "gains",
+            "IAE mm*s",
+            "overshoot",
+            "settle s",
+            "max |e|/rho",
+            "inside",
+            "fault"
         );
-        let opt = |v: Option<f64>, digits: usize| {
-            v.map_or("-".to_string(), |v| format!("{v:.digits$}"))
-        };
+        let opt =
+            |v: Option<f64>, digits: usize| v.map_or("-".to_string(), |v| format!("{v:.digits$}"));
         for r in &self.runs {
             let m = &r.metrics;
             let fault = match (&r.fault, r.limit_cycle_t_s) {
@@ -584,7 +595,8 @@ impl Prediction {
         std::fs::create_dir_all(dir).map_err(|e| LabError::io(dir, e))?;
         let mut files = Vec::new();
         for (name, description) in &self.scenarios {
-            let runs: Vec<&PredictedRun> = self.runs.iter().filter(|r| &r.scenario == name).collect();
+            let runs: Vec<&PredictedRun> =
+                self.runs.iter().filter(|r| &r.scenario == name).collect();
             let labels: Vec<String> = runs.iter().map(|r| format!("{} gains", r.label)).collect();
             // No kind: the gain sets share one, and the colour tells them apart.
             let plot_runs: Vec<crate::plots::PlotRun<'_>> = runs
