@@ -236,16 +236,24 @@ fn main() -> anyhow::Result<()> {
                 .collect::<String>()
         );
         for (label, o) in [("a", &a), ("b", &b)] {
+            let failures = o.validation.reasons(3);
             println!(
-                "    ({label}) J {:.2} -> {:.2}; step-0s / sine-0s IAE on the true plant {}",
+                "    ({label}) J {:.2} -> {:.2} ({} faulted runs on the tuning plants); step-0s / \
+                 sine-0s IAE on the true plant {}{}",
                 o.tune.start.total,
                 o.tune.tuned.total,
+                o.tune.tuned.faults,
                 p.runs
                     .iter()
                     .filter(|r| r.label == label)
                     .map(|r| format!("{:.3}", r.metrics.iae))
                     .collect::<Vec<_>>()
-                    .join(" / ")
+                    .join(" / "),
+                if failures.is_empty() {
+                    String::new()
+                } else {
+                    format!("; validation failures: {failures}")
+                }
             );
         }
     }

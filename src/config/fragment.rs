@@ -51,9 +51,9 @@ pub enum FragmentError {
         fragment: String,
         /// The configuration's origin.
         base: String,
-        /// The daemon's verdict (names the key path).
+        /// The daemon's verdict (names the key path); boxed, it is large.
         #[source]
-        source: ConfigError,
+        source: Box<ConfigError>,
     },
 }
 
@@ -187,7 +187,7 @@ pub fn check(
     let config = Config::load_str(&merged, &origin).map_err(|source| FragmentError::Config {
         fragment: fragment_origin.to_string(),
         base: base_origin.to_string(),
-        source,
+        source: Box::new(source),
     })?;
     Ok((merged, config))
 }

@@ -391,7 +391,7 @@ impl Validation {
     }
 }
 
-/// Why one run fails the validation rule (module docs), or None.
+/// One run's IAE and why it fails the validation rule (module docs; empty: it passes).
 fn run_failure(
     preset: &Preset,
     scenario: usize,
@@ -420,7 +420,8 @@ fn run_failure(
             INSIDE_SHARE * 100.0
         ));
     }
-    if !(m.iae <= IAE_FACTOR * nominal_iae) {
+    // NaN (a run that never produced a finite IAE) fails too.
+    if m.iae.is_nan() || m.iae > IAE_FACTOR * nominal_iae {
         why.push(format!(
             "{name} IAE {:.2} mm*s > {IAE_FACTOR} x {:.2} predicted",
             m.iae, nominal_iae
