@@ -545,6 +545,22 @@ impl Calibration {
         (self.mm_from_counts(c.saturating_add(1)) - self.mm_from_counts(c)).abs()
     }
 
+    /// The count that reads joint angle 0° (`encoder.zero_count`, or what homing set).
+    pub fn zero_count(&self) -> i32 {
+        self.zero_count
+    }
+
+    /// Moves the encoder zero so that `count` reads `stroke_mm` (homing: the count at the end
+    /// stop reads `home_mm`). Exact in counts: the zero is `count` minus the counts `stroke_mm`
+    /// lies from the zero, so `mm_from_counts(count)` is `stroke_mm` to within half a count.
+    /// Returns the new zero.
+    pub fn set_zero_at(&mut self, count: i32, stroke_mm: f64) -> i32 {
+        let from_zero = i64::from(self.counts_from_mm(stroke_mm)) - i64::from(self.zero_count);
+        let zero = (i64::from(count) - from_zero).clamp(i64::from(i32::MIN), i64::from(i32::MAX));
+        self.zero_count = zero as i32;
+        self.zero_count
+    }
+
     /// Chamber A (cap side) channel.
     pub fn pressure_a(&self) -> &PressureChannel {
         &self.pressure_a
@@ -652,6 +668,25 @@ mod tests {
         // 2000 counts/rev = 0.18°/count; 1.2°/mm → 0.15 mm/count.
         assert!((cal.mm_per_count_at(30.0) - 0.15).abs() < 1e-12);
         assert_eq!(cal.counts_from_mm(75.0), 500);
+    }
+
+    #[test]
+    fn set_zero_at_makes_the_count_read_the_stroke() {
+        let mut cal = Calibration::new(&CalibrationParams {
+            encoder: EncoderParams {
+                zero_count: 12_345,
+                invert: true,
+                ..Default::default()
+            },
+            ..Default::default()
+        })
+        .unwrap();
+        for (count, mm) in [(-20_000, 0.0), (7, 3.3), (31_000, -1.0)] {
+            cal.set_zero_at(count, mm);
+            assert!((cal.mm_from_counts(count) - mm).abs() <= 0.075 + 1e-12, "{count} {mm}");
+        }
+        assert_eq!(cal.set_zero_at(500, 0.0), 500);
+        assert_eq!(cal.zero_count(), 500);
     }
 
     #[test]

@@ -18,7 +18,13 @@
 //!    ▲  ◄── hold_here with no position ──┘   │                               │
 //!    │                                       └── stale / limit / estop ──────┤
 //!    └────────────────────────────── reset() ◄───────────────────────────────┘
+//!
+//!   Idle / Tracking ── start_homing ──► Homing ── done ──► Idle (holding at the back-off)
+//!                                         └── any fault, homing_* faults included ──► Fault
 //! ```
+//! * `Homing`: the homing sequence drives the valve ([`crate::homing`]): seek the retracted stop,
+//!   set the encoder zero there, back off in the hold. Soft limits and supervision are not
+//!   checked (the position is not known until the zero is set); every other check is.
 //! * `Idle`: no reference; the valve gets the idle stop reaction (`stop.idle`, default an active
 //!   hold of the position measured when idling began, so start-up does not move a finger);
 //!   sensor faults, over-pressure, encoder jumps and stale feedback are still watched (an idle
@@ -59,6 +65,9 @@ use serde::{Deserialize, Serialize};
 use tpg_protocol::{AdcCode, DacCode};
 
 use crate::calibration::{Calibration, CalibrationError, CalibrationParams};
+use crate::homing::{
+    Homing, HomingEvent, HomingFault, HomingParams, HomingSample, HomingStatus, HomingStep,
+};
 use crate::{ControlOutput, Controller, ControllerParams, ParamError, Reference};
 
 /// The valve's closed centre, V (MPYE-5: 0–10 V setpoint, all ports closed at 5 V).
@@ -440,6 +449,8 @@ pub struct FingerConfig {
     pub supervision: SupervisionParams,
     /// What the valve does when the finger is not tracking.
     pub stop: StopParams,
+    /// How the finger finds its retracted end stop and sets its encoder zero (`[finger.homing]`).
+    pub homing: HomingParams,
     /// Open-loop valve setpoint, V in [0, 10], when `stop.null_v` is not calibrated: the output of
     /// a stop without a hold, before the first feedback and at shutdown. Default 5.0, the closed
     /// centre (see the module docs for why, and why it does not hold the piston).
@@ -460,6 +471,7 @@ impl Default for FingerConfig {
             limits: SafetyLimits::default(),
             supervision: SupervisionParams::default(),
             stop: StopParams::default(),
+            homing: HomingParams::default(),
             safe_output_v: VALVE_CENTRE_V,
             status_fault_mask: 0x0F,
         }
@@ -468,7 +480,7 @@ impl Default for FingerConfig {
 
 impl FingerConfig {
     /// Checks every key for a finger run at `period_s`; errors name the key path
-    /// (`calibration.…`, `controller.…`, `limits.…`, `supervision.…`, `stop.…`, `valve_sign`,
+    /// (`calibration.…`, `controller.…`, `limits.…`, `supervision.…`, `stop.…`, `homing.…`, `valve_sign`,
     /// `safe_output_v`).
     pub fn validate(&self, period_s: f64) -> Result<(), FingerError> {
         ParamError::check_positive("", "period_s", period_s)?;
@@ -479,6 +491,21 @@ impl FingerConfig {
         self.limits.validate(period_s)?;
         self.supervision.validate(period_s)?;
         self.stop.validate()?;
+        self.homing.validate(period_s)?;
+        let target_mm = self.homing.backoff_target_mm();
+        if !(self.limits.soft_min_mm..=self.limits.soft_max_mm).contains(&target_mm) {
+            return Err(ParamError::new(
+                "homing",
+                "backoff_mm",
+                self.homing.backoff_mm,
+                format!(
+                    "a distance that puts home_mm + backoff_mm = {target_mm} mm inside the soft \
+                     limits [{}, {}] mm",
+                    self.limits.soft_min_mm, self.limits.soft_max_mm
+                ),
+            )
+            .into());
+        }
         if self.valve_sign != 1 && self.valve_sign != -1 {
             return Err(ParamError::new(
                 "",
@@ -549,6 +576,26 @@ pub enum FaultReason {
     /// The MCU reports its valve supply missing (McuStatus VALVE_SUPPLY, raised by the engine):
     /// it holds every valve at centre.
     ValveSupply,
+    /// Homing took longer than `homing.timeout_ms` (the stop was not found, or the back-off did
+    /// not settle).
+    HomingTimeout,
+    /// Homing: the piston stopped and the pressures settled without chamber B rising
+    /// `homing.pressure_rise_kpa` above chamber A (no supply pressure, a closed valve, a dead
+    /// sensor).
+    HomingNoPressureRise,
+    /// Homing: the finger moved `homing.wrong_direction_mm` towards extension while seeking the
+    /// retracted stop (a reversed valve sign or encoder).
+    HomingWrongDirection,
+}
+
+impl From<HomingFault> for FaultReason {
+    fn from(f: HomingFault) -> Self {
+        match f {
+            HomingFault::Timeout => Self::HomingTimeout,
+            HomingFault::NoPressureRise => Self::HomingNoPressureRise,
+            HomingFault::WrongDirection => Self::HomingWrongDirection,
+        }
+    }
 }
 
 // FaultReason::ALL lists every variant once, in ordinal order.
@@ -566,7 +613,7 @@ pub const STATUS_VALVE_SAFE: u8 = 0x04;
 impl FaultReason {
     /// Every reason once (`SensorFault` with no bits): for counters that must exist before the
     /// first fault, and for checks that every reason is documented.
-    pub const ALL: [FaultReason; 14] = [
+    pub const ALL: [FaultReason; 17] = [
         Self::StaleFeedback,
         Self::SoftLimit,
         Self::OverPressure,
@@ -581,6 +628,9 @@ impl FaultReason {
         Self::Oscillation,
         Self::ValveSafe,
         Self::ValveSupply,
+        Self::HomingTimeout,
+        Self::HomingNoPressureRise,
+        Self::HomingWrongDirection,
     ];
 
     /// The place of `self` in [`FaultReason::ALL`]; the exhaustive match makes a new variant a
@@ -601,6 +651,9 @@ impl FaultReason {
             Self::Oscillation => 11,
             Self::ValveSafe => 12,
             Self::ValveSupply => 13,
+            Self::HomingTimeout => 14,
+            Self::HomingNoPressureRise => 15,
+            Self::HomingWrongDirection => 16,
         }
     }
 
@@ -621,6 +674,9 @@ impl FaultReason {
             Self::Oscillation => "oscillation",
             Self::ValveSafe => "valve_safe",
             Self::ValveSupply => "valve_supply",
+            Self::HomingTimeout => "homing_timeout",
+            Self::HomingNoPressureRise => "homing_no_pressure_rise",
+            Self::HomingWrongDirection => "homing_wrong_direction",
         }
     }
 
@@ -633,8 +689,18 @@ impl FaultReason {
     /// an over-run means the loop's timing is not kept.
     /// `valve_safe` and `valve_supply` trust the sensors but not the valve: the MCU centres it,
     /// so a hold could not act.
+    /// A homing time-out or missing pressure rise trusts the sensors (the hold needs no zero: it
+    /// keeps the position measured at the stop); a homing that ran the wrong way does not (a
+    /// reversed valve sign would make the hold run away too).
     pub const fn trusts_feedback(self) -> bool {
-        matches!(self, Self::FollowingError | Self::Oscillation | Self::EStop)
+        matches!(
+            self,
+            Self::FollowingError
+                | Self::Oscillation
+                | Self::EStop
+                | Self::HomingTimeout
+                | Self::HomingNoPressureRise
+        )
     }
 }
 
@@ -647,6 +713,9 @@ pub enum FingerState {
     Idle,
     /// Following a reference in closed loop.
     Tracking,
+    /// Finding the retracted end stop and setting the encoder zero (the homing sequence,
+    /// [`crate::homing`]); back to `Idle`, holding at the back-off position, when done.
+    Homing,
     /// Latched fault: the safe output until `reset`.
     Fault(FaultReason),
 }
@@ -690,6 +759,10 @@ pub struct FingerOutput {
     /// The stop reaction driving the valve: None while tracking, else hold or the open-loop
     /// output (what status shows, so an operator sees why a finger holds).
     pub stop: Option<StopAction>,
+    /// Homed, homing (which phase) or not homed, after this step.
+    pub homing: HomingStatus,
+    /// What homing did in this step, if anything (for the journal).
+    pub homing_event: Option<HomingEvent>,
 }
 
 /// How [`Finger::swap_controller`] went.
@@ -748,6 +821,9 @@ pub struct Finger {
     /// The clamped reference of the previous period, mm (NaN at a tracking start).
     prev_reference_mm: f64,
     osc: Oscillation,
+    homing: Homing,
+    /// The encoder zero was set at the stop and has not been lost since.
+    homed: bool,
 }
 
 /// The oscillation detector's state: a fixed ring of the step numbers of the last saturated
@@ -890,6 +966,8 @@ impl Finger {
             ferror_over: 0,
             prev_reference_mm: f64::NAN,
             osc: Oscillation::new(&config.supervision, period_s),
+            homing: Homing::new(&config.homing, period_s),
+            homed: false,
         };
         finger.begin_stop();
         Ok(finger)
@@ -917,7 +995,7 @@ impl Finger {
     fn begin_stop(&mut self) {
         let s = &self.config.stop;
         let action = match self.state {
-            FingerState::Tracking => {
+            FingerState::Tracking | FingerState::Homing => {
                 self.stop = None;
                 return;
             }
@@ -1090,7 +1168,9 @@ impl Finger {
         self.ref_ticks = 0;
         self.pending_restart = true;
         self.last_segment = 0;
-        if self.state == FingerState::Idle {
+        if matches!(self.state, FingerState::Idle | FingerState::Homing) {
+            // A reference (the engine only sends a hold here) aborts a homing.
+            self.homing.cancel();
             self.controller.reset();
             self.state = FingerState::Tracking;
             self.stop = None;
@@ -1126,6 +1206,7 @@ impl Finger {
     /// MCU). The first fault is kept until [`Finger::reset`].
     pub fn fault(&mut self, reason: FaultReason) {
         if !matches!(self.state, FingerState::Fault(_)) {
+            self.homing.cancel();
             self.state = FingerState::Fault(reason);
             self.reference_mm = f64::NAN;
             self.begin_stop();
@@ -1135,6 +1216,7 @@ impl Finger {
     /// Clears a fault (or stops tracking): Idle, controller reset, the stale-feedback timer
     /// restarted. Returns the reference for dropping off the RT thread.
     pub fn reset(&mut self) -> Option<Reference> {
+        self.homing.cancel();
         self.state = FingerState::Idle;
         self.controller.reset();
         self.stale_ticks = 0;
@@ -1185,6 +1267,10 @@ impl Finger {
             }
         }
         let mut controlled = false;
+        let mut homing_event = None;
+        if self.state == FingerState::Homing {
+            homing_event = self.homing_period(fresh.is_some());
+        }
         if self.state == FingerState::Tracking {
             let t_s = self.ref_ticks as f64 * self.period_s;
             self.ref_ticks = self.ref_ticks.saturating_add(1);
@@ -1223,7 +1309,7 @@ impl Finger {
                 // else: a tick without fresh feedback holds the previous command.
             }
         }
-        if self.state != FingerState::Tracking {
+        if !matches!(self.state, FingerState::Tracking | FingerState::Homing) {
             match self.stop {
                 Some(StopAction::Hold) if fresh.is_some() && self.position_mm.is_finite() => {
                     if !self.hold_target_mm.is_finite() {
@@ -1258,6 +1344,123 @@ impl Finger {
             controlled,
             control: self.control,
             stop: self.stop,
+            homing: self.homing_status(),
+            homing_event,
+        }
+    }
+
+    /// Starts homing (module [`crate::homing`]): the finger leaves Idle or Tracking for
+    /// [`FingerState::Homing`] and is not homed until the new stop is found. Returns the reference
+    /// it was following, for dropping off the RT thread. A faulted finger does not start (reset
+    /// it first): returns None and stays as it is.
+    pub fn start_homing(&mut self) -> Option<Reference> {
+        if matches!(self.state, FingerState::Fault(_)) {
+            return None;
+        }
+        self.state = FingerState::Homing;
+        self.stop = None;
+        self.homed = false;
+        self.reference_mm = f64::NAN;
+        self.homing.start();
+        self.reference.take()
+    }
+
+    /// Whether the encoder zero was set at the stop and not lost since.
+    pub fn homed(&self) -> bool {
+        self.homed
+    }
+
+    /// Whether position commands need a homed finger (`homing.required`) and it is not homed.
+    pub fn needs_homing(&self) -> bool {
+        self.config.homing.required && !self.homed
+    }
+
+    /// Not homed, homing (which phase), or homed.
+    pub fn homing_status(&self) -> HomingStatus {
+        match self.homing.phase() {
+            Some(p) if self.state == FingerState::Homing => HomingStatus::Homing(p),
+            _ if self.homed => HomingStatus::Homed,
+            _ => HomingStatus::NotHomed,
+        }
+    }
+
+    /// The MCU lost its counts (it rebooted, or the link to it went away): the zero is no longer
+    /// known. A homing under way carries on (it finds the stop in the new counts).
+    pub fn forget_home(&mut self) {
+        self.homed = false;
+    }
+
+    /// The valve output that drives towards the retracted stop: the open-loop output moved
+    /// `homing.seek_offset_v` towards retraction (`5 + valve_sign · u` with u < 0 retracts).
+    pub fn homing_seek_v(&self) -> f64 {
+        (self.open_loop_v()
+            - f64::from(self.config.valve_sign) * self.config.homing.seek_offset_v)
+            .clamp(0.0, 10.0)
+    }
+
+    /// One period of homing (module [`crate::homing`]); `fresh` when this period brought feedback.
+    fn homing_period(&mut self, fresh: bool) -> Option<HomingEvent> {
+        let sample = match self.last_count {
+            Some(encoder_count) if fresh && self.position_mm.is_finite() => Some(HomingSample {
+                encoder_count,
+                position_mm: self.position_mm,
+                pa_kpa: self.pa_kpa,
+                pb_kpa: self.pb_kpa,
+            }),
+            _ => None,
+        };
+        match self.homing.step(sample.as_ref()) {
+            HomingStep::Seek => {
+                self.valve_v = self.homing_seek_v();
+                None
+            }
+            HomingStep::StopFound { encoder_count } => {
+                let home_mm = self.config.homing.home_mm;
+                let zero_count = self.cal.set_zero_at(encoder_count, home_mm);
+                self.position_mm = self.cal.mm_from_counts(encoder_count);
+                self.homed = true;
+                // The back-off: the hold, towards the target, from the force pressing the
+                // piston into the stop now.
+                self.hold_target_mm = self.config.homing.backoff_target_mm();
+                self.hold_start_kpa = self.net_force_kpa();
+                self.hold_force_i_kpa = 0.0;
+                self.hold_i_v = 0.0;
+                self.hold_saturated = 0;
+                self.valve_v = self.hold_step();
+                Some(HomingEvent::StopFound {
+                    encoder_count,
+                    zero_count,
+                    home_mm,
+                })
+            }
+            HomingStep::Backoff => {
+                if fresh {
+                    self.valve_v = self.hold_step();
+                }
+                None
+            }
+            HomingStep::Done => {
+                self.state = FingerState::Idle;
+                if self.config.stop.idle == StopAction::Hold {
+                    // Carry on with the back-off's hold (its target and integrals): no bump.
+                    self.stop = Some(StopAction::Hold);
+                } else {
+                    self.begin_stop();
+                }
+                Some(HomingEvent::Done {
+                    position_mm: self.position_mm,
+                })
+            }
+            HomingStep::Fault(f) => {
+                self.fault(f.into());
+                Some(HomingEvent::Failed(f))
+            }
+            HomingStep::Inactive => {
+                // Unreachable (Homing state means the sequence runs); stop safely if it happens.
+                self.state = FingerState::Idle;
+                self.begin_stop();
+                None
+            }
         }
     }
 

@@ -15,6 +15,7 @@
 //! * [`fopid`](crate::fopid): PI^λD^μ with limits and anti-windup (eqs. 9–17);
 //! * [`prescribed`](crate::prescribed): the composition (eq. 18), the three variants;
 //! * [`reference`](crate::reference): hold, step, ramp, sine and segment sequences;
+//! * [`homing`](crate::homing): finding the retracted end stop and setting the encoder zero;
 //! * [`metrics`](crate::metrics): IAE, ISE, ITAE, rise, settling, overshoot,
 //!   steady-state error, bounds, effort;
 //! * [`record`](crate::record): the one sample schema every recording uses (docs/recording.md).
@@ -38,6 +39,7 @@ pub mod calibration;
 pub mod finger;
 pub mod fopid;
 pub mod fractional;
+pub mod homing;
 pub mod metrics;
 pub mod ppf;
 pub mod prescribed;

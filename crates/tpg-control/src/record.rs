@@ -109,12 +109,13 @@ schema! {
     lost_samples,
 }
 
-/// A finger state as the `state` column's number: 0 idle, 1 tracking, 2 fault.
+/// A finger state as the `state` column's number: 0 idle, 1 tracking, 2 fault, 3 homing.
 pub fn state_code(s: FingerState) -> f64 {
     match s {
         FingerState::Idle => 0.0,
         FingerState::Tracking => 1.0,
         FingerState::Fault(_) => 2.0,
+        FingerState::Homing => 3.0,
     }
 }
 
