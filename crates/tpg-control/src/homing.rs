@@ -203,6 +203,8 @@ pub enum HomingFault {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum HomingEvent {
+    /// Homing started (emitted by the engine when it applies the `home` request).
+    Started,
     /// The stop was detected at `encoder_count`, and the zero set to `zero_count` so that it
     /// reads `home_mm`.
     StopFound {

@@ -30,6 +30,7 @@ use serde::Serialize;
 use crate::seqlock::SeqLock;
 use crate::stats::{RtCounters, RtStats};
 use tpg_control::finger::{FaultReason, FingerState, StopAction};
+use tpg_control::homing::{HomingEvent, HomingPhase, HomingStatus};
 use tpg_control::{Controller, Reference};
 use tpg_link::LinkCounters;
 use tpg_protocol::{DacCode, FingerId, McuFaults, FINGERS};
@@ -92,8 +93,15 @@ pub enum EngineCommand {
         /// One reference per finger.
         references: [Option<Reference>; FINGERS],
     },
-    /// Hold where the finger is now.
+    /// Hold where the finger is now (aborts a homing under way).
     Hold {
+        /// Addressed fingers.
+        target: Target,
+    },
+    /// Home the addressed fingers (`tpg_control::homing`): seek the retracted end stop, set the
+    /// encoder zero there, back off and hold. Faulted fingers are skipped (all faulted: refused);
+    /// refused while the e-stop is latched or link-up runs.
+    Home {
         /// Addressed fingers.
         target: Target,
     },
@@ -161,6 +169,7 @@ impl EngineCommand {
             EngineCommand::SetReference { .. } => "set_reference",
             EngineCommand::SetReferences { .. } => "set_references",
             EngineCommand::Hold { .. } => "hold",
+            EngineCommand::Home { .. } => "home",
             EngineCommand::Retune { .. } => "retune",
             EngineCommand::EStop => "estop",
             EngineCommand::Reset { .. } => "reset",
@@ -229,6 +238,23 @@ pub enum RejectReason {
     StallAlreadyRan,
     /// The request reached the RT loop after its `not_after_ns`: it was not applied.
     Expired,
+    /// A position command to a finger with `homing.required` that is not homed: home it first.
+    NotHomed,
+    /// A position command to a finger that is homing: wait for it to finish (or `hold` to abort).
+    Homing,
+    /// Homing asked for while link-up runs (the valves are not enabled yet).
+    LinkingUp,
+}
+
+/// Why the engine forgot that the fingers were homed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HomeLostReason {
+    /// The MCU's uptime went back (or it reported a watchdog reset): it rebooted and its encoder
+    /// counts restarted.
+    McuRebooted,
+    /// The link went away (the MCU behind it may have been power-cycled; the engine cannot tell).
+    LinkLost,
 }
 
 /// A link problem, as a `Copy` value.
@@ -308,6 +334,23 @@ pub enum EngineEvent {
         from: FingerState,
         /// After.
         to: FingerState,
+    },
+    /// A finger's homing started, found its stop and set the zero, finished, or failed.
+    Homing {
+        /// Whose.
+        #[serde(serialize_with = "ser_finger")]
+        finger: FingerId,
+        /// Cycle.
+        cycle: u64,
+        /// What happened.
+        event: HomingEvent,
+    },
+    /// Every finger is not homed any more.
+    HomeLost {
+        /// Cycle.
+        cycle: u64,
+        /// Why.
+        reason: HomeLostReason,
     },
     /// A finger's reference started a new segment (the envelope restarted).
     SegmentStarted {
@@ -492,6 +535,10 @@ pub struct FingerStatus {
     pub bound_exits: u32,
     /// The controller's envelope re-openings so far.
     pub bound_reopens: u32,
+    /// Not homed, homing (phase) or homed.
+    pub homing: HomingStatus,
+    /// `homing.required`: position commands are refused until homed.
+    pub homing_required: bool,
 }
 
 /// The live status the service reads without locks: written by the RT thread every cycle.
@@ -547,7 +594,7 @@ impl EngineStatus {
 }
 
 /// Words per [`FingerStatus`] in the sequence lock.
-const FINGER_WORDS: usize = 13;
+const FINGER_WORDS: usize = 14;
 /// Words of [`LinkCounters`].
 const LINK_WORDS: usize = 16;
 /// Words of the whole [`EngineStatus`].
@@ -635,6 +682,7 @@ impl EngineStatus {
             w.u64(f.feedback_age_cycles);
             w.u64(u64::from(f.bound_exits));
             w.u64(u64::from(f.bound_reopens));
+            w.u64(encode_homing(f.homing) | u64::from(f.homing_required) << 8);
         }
         let r = &self.rt;
         w.u64(r.cycles);
@@ -702,6 +750,8 @@ impl EngineStatus {
             feedback_age_cycles: r.u64(),
             bound_exits: r.u64() as u32,
             bound_reopens: r.u64() as u32,
+            homing: decode_homing(r.peek()),
+            homing_required: (r.u64() >> 8) & 1 != 0,
         });
         let rt = RtCounters {
             cycles: r.u64(),
@@ -1065,12 +1115,33 @@ impl RtEnd {
     }
 }
 
-/// [`FingerState`] as one word: 0 Idle, 1 Tracking, 2 + reason code × 256 + sensor bits ×
-/// 65 536 for a fault.
+/// [`HomingStatus`] as a byte: 0 not homed, 1 seeking, 2 backing off, 3 homed.
+fn encode_homing(h: HomingStatus) -> u64 {
+    match h {
+        HomingStatus::NotHomed => 0,
+        HomingStatus::Homing(HomingPhase::Seek) => 1,
+        HomingStatus::Homing(HomingPhase::Backoff) => 2,
+        HomingStatus::Homed => 3,
+    }
+}
+
+/// Inverse of [`encode_homing`] (low byte); an unknown code reads as not homed.
+fn decode_homing(w: u64) -> HomingStatus {
+    match w & 0xFF {
+        1 => HomingStatus::Homing(HomingPhase::Seek),
+        2 => HomingStatus::Homing(HomingPhase::Backoff),
+        3 => HomingStatus::Homed,
+        _ => HomingStatus::NotHomed,
+    }
+}
+
+/// [`FingerState`] as one word: 0 Idle, 1 Tracking, 3 Homing, 2 + reason code × 256 + sensor
+/// bits × 65 536 for a fault.
 fn encode_state(s: FingerState) -> u64 {
     match s {
         FingerState::Idle => 0,
         FingerState::Tracking => 1,
+        FingerState::Homing => 3,
         FingerState::Fault(r) => {
             let (code, bits) = match r {
                 FaultReason::StaleFeedback => (0, 0),
@@ -1087,6 +1158,9 @@ fn encode_state(s: FingerState) -> u64 {
                 FaultReason::Oscillation => (11, 0),
                 FaultReason::ValveSafe => (12, 0),
                 FaultReason::ValveSupply => (13, 0),
+                FaultReason::HomingTimeout => (14, 0),
+                FaultReason::HomingNoPressureRise => (15, 0),
+                FaultReason::HomingWrongDirection => (16, 0),
             };
             2 | code << 8 | u64::from(bits) << 16
         }
@@ -1098,6 +1172,7 @@ fn decode_state(w: u64) -> FingerState {
     match w & 0xFF {
         0 => FingerState::Idle,
         1 => FingerState::Tracking,
+        3 => FingerState::Homing,
         _ => FingerState::Fault(match (w >> 8) & 0xFF {
             0 => FaultReason::StaleFeedback,
             1 => FaultReason::SoftLimit,
@@ -1112,6 +1187,9 @@ fn decode_state(w: u64) -> FingerState {
             11 => FaultReason::Oscillation,
             12 => FaultReason::ValveSafe,
             13 => FaultReason::ValveSupply,
+            14 => FaultReason::HomingTimeout,
+            15 => FaultReason::HomingNoPressureRise,
+            16 => FaultReason::HomingWrongDirection,
             _ => FaultReason::LinkFault,
         }),
     }
@@ -1173,6 +1251,12 @@ mod tests {
             fs.retune_cycle = k + 3;
             fs.feedback_age_cycles = i as u64;
             fs.stop = [None, Some(StopAction::Hold), Some(StopAction::SafeOutput)][i];
+            fs.homing = [
+                HomingStatus::Homed,
+                HomingStatus::Homing(HomingPhase::Backoff),
+                HomingStatus::Homing(HomingPhase::Seek),
+            ][i];
+            fs.homing_required = i != 1;
         }
         s.rt.cycles = k;
         s.rt.overruns = 2;
@@ -1202,7 +1286,7 @@ mod tests {
     fn every_state_round_trips() {
         let mut reasons = FaultReason::ALL;
         reasons[4] = FaultReason::SensorFault(0xA5);
-        let mut states = vec![FingerState::Idle, FingerState::Tracking];
+        let mut states = vec![FingerState::Idle, FingerState::Tracking, FingerState::Homing];
         states.extend(reasons.map(FingerState::Fault));
         for s in states {
             assert_eq!(decode_state(encode_state(s)), s, "{s:?}");

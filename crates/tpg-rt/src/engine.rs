@@ -30,6 +30,15 @@
 //! allocator of `tests/engine_alloc.rs` proves it over 60 000 cycles with command bursts and
 //! retunes. Nothing here blocks except the sleep to the next deadline.
 //!
+//! # Homing
+//! `Home` starts each addressed finger's homing sequence (`tpg_control::homing`); its steps are
+//! journalled as [`EngineEvent::Homing`]. Position commands (move, move_each, set_reference(s))
+//! to a finger that is homing are refused (`Homing`; `Hold` aborts it), and to a finger with
+//! `homing.required` that is not homed (`NotHomed`). The MCU's counts restart when it reboots:
+//! an McuStatus whose uptime went back (not a wrap) or that newly reports WATCHDOG_RESET clears
+//! every finger's `homed` ([`EngineEvent::HomeLost`], `mcu_rebooted`); so does a link that
+//! disconnects (`link_lost`): the engine cannot see what happened to the MCU behind it.
+//!
 //! # Faults and resets
 //! - E-stop: every finger faults (`EStop`) and each command carries ESTOP until a reset, unless
 //!   all three fingers hold after an e-stop (`stop.e_stop = "hold"`): then the e-stop is latched
@@ -54,6 +63,7 @@
 use tpg_control::finger::{
     FaultReason, Finger, FingerFeedback, FingerOutput, FingerState, StopAction, SwapOutcome,
 };
+use tpg_control::homing::HomingEvent;
 use tpg_control::Reference;
 use tpg_link::{Link, LinkError};
 use tpg_protocol::{
@@ -63,7 +73,7 @@ use tpg_protocol::{
 
 use super::channels::{
     CycleSample, EngineCommand, EngineEvent, EngineRequest, EngineStatus, FingerSample,
-    FingerStatus, Handback, LinkEventKind, RejectReason, RtEnd, Target,
+    FingerStatus, Handback, HomeLostReason, LinkEventKind, RejectReason, RtEnd, Target,
 };
 use super::clock::{Clock, ClockError, PeriodicClock, Wake};
 use super::stats::{RtStats, StatsError};
@@ -515,6 +525,11 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
 
     fn on_mcu_status(&mut self, s: &McuStatus) {
         self.mcu_seen = true;
+        if let Some(prev) = self.mcu_status {
+            if mcu_rebooted(&prev, s) {
+                self.lose_home(HomeLostReason::McuRebooted);
+            }
+        }
         self.mcu_status = Some(*s);
         if s.faults != self.mcu_faults {
             self.mcu_faults = s.faults;
@@ -570,6 +585,9 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
             for f in &mut self.fingers {
                 f.fault(FaultReason::LinkFault);
             }
+            if self.fingers.iter().any(Finger::homed) {
+                self.lose_home(HomeLostReason::LinkLost);
+            }
         }
         if !self.link_problem {
             self.link_problem = true;
@@ -578,6 +596,32 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 kind,
             });
         }
+    }
+
+    /// Every finger is not homed any more.
+    fn lose_home(&mut self, reason: HomeLostReason) {
+        for f in &mut self.fingers {
+            f.forget_home();
+        }
+        self.rt.emit(EngineEvent::HomeLost {
+            cycle: self.cycle,
+            reason,
+        });
+    }
+
+    /// Which fingers a position command addresses (None: not a position command).
+    fn position_targets(cmd: &EngineCommand) -> Option<[bool; FINGERS]> {
+        Some(match cmd {
+            EngineCommand::Move { target, .. } => std::array::from_fn(|i| target.includes(i)),
+            EngineCommand::MoveEach { positions_mm } => positions_mm.map(|p| p.is_some()),
+            EngineCommand::SetReference { finger, .. } => {
+                std::array::from_fn(|i| i == finger.index())
+            }
+            EngineCommand::SetReferences { references } => {
+                std::array::from_fn(|i| references[i].is_some())
+            }
+            _ => return None,
+        })
     }
 
     /// Step 3. Returns the requests handled.
@@ -670,8 +714,19 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 | EngineCommand::SetReferences { .. }
                 | EngineCommand::Hold { .. }
         );
-        if moves_or_refs && self.estop {
+        if (moves_or_refs || matches!(req.command, EngineCommand::Home { .. })) && self.estop {
             return self.reject(req, RejectReason::EStopLatched);
+        }
+        if let Some(targets) = Self::position_targets(&req.command) {
+            // Faulted fingers are dealt with below (skipped, or the whole request refused).
+            let addressed = |i: usize| targets[i] && !self.faulted(i);
+            if (0..FINGERS).any(|i| addressed(i) && self.fingers[i].state() == FingerState::Homing)
+            {
+                return self.reject(req, RejectReason::Homing);
+            }
+            if (0..FINGERS).any(|i| addressed(i) && self.fingers[i].needs_homing()) {
+                return self.reject(req, RejectReason::NotHomed);
+            }
         }
         match req.command {
             EngineCommand::Move {
@@ -742,6 +797,28 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                     let old = self.fingers[i].hold_here();
                     self.segments[i] = None;
                     self.retire(old);
+                }
+                self.applied(id, name);
+            }
+            EngineCommand::Home { target } => {
+                if self.linking_up {
+                    return self.reject(req, RejectReason::LinkingUp);
+                }
+                if (0..FINGERS).all(|i| !target.includes(i) || self.faulted(i)) {
+                    return self.reject(req, RejectReason::FingerFaulted);
+                }
+                for i in 0..FINGERS {
+                    if !target.includes(i) || self.faulted(i) {
+                        continue;
+                    }
+                    let old = self.fingers[i].start_homing();
+                    self.segments[i] = None;
+                    self.retire(old);
+                    self.rt.emit(EngineEvent::Homing {
+                        finger: FingerId::ALL[i],
+                        cycle: self.cycle,
+                        event: HomingEvent::Started,
+                    });
                 }
                 self.applied(id, name);
             }
@@ -898,6 +975,13 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
             }
             let out = finger.step(fb.as_ref());
             let id = FingerId::ALL[i];
+            if let Some(event) = out.homing_event {
+                self.rt.emit(EngineEvent::Homing {
+                    finger: id,
+                    cycle: self.cycle,
+                    event,
+                });
+            }
             if out.state != self.states[i] {
                 self.rt.emit(EngineEvent::FingerState {
                     finger: id,
@@ -1053,6 +1137,8 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 stop: self.fingers[i].stop_reaction(),
                 bound_exits: s.bound_exits,
                 bound_reopens: s.bound_reopens,
+                homing: self.fingers[i].homing_status(),
+                homing_required: self.fingers[i].config().homing.required,
             }
         });
         let status = EngineStatus {
@@ -1081,6 +1167,20 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
     }
 }
 
+/// How far below `u32::MAX` an uptime may be for a smaller next one to be its wrap (49.7 days)
+/// rather than a reboot, ms: one minute, many 10 Hz heartbeats.
+const UPTIME_WRAP_MARGIN_MS: u32 = 60_000;
+
+/// Whether `now` comes from an MCU that rebooted since `prev`: its uptime went back (except the
+/// wrap after 49.7 days) or it newly reports a watchdog reset.
+fn mcu_rebooted(prev: &McuStatus, now: &McuStatus) -> bool {
+    let wrapped = prev.uptime_ms > u32::MAX - UPTIME_WRAP_MARGIN_MS
+        && now.uptime_ms < UPTIME_WRAP_MARGIN_MS;
+    (now.uptime_ms < prev.uptime_ms && !wrapped)
+        || (now.faults.contains(McuFaults::WATCHDOG_RESET)
+            && !prev.faults.contains(McuFaults::WATCHDOG_RESET))
+}
+
 /// Whether sequence `a` was sent before `b` (wrapping, RFC 1982-style half-range compare).
 fn seq_before(a: u16, b: u16) -> bool {
     (a.wrapping_sub(b) as i16) < 0
@@ -1089,6 +1189,24 @@ fn seq_before(a: u16, b: u16) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_uptime_that_goes_back_is_a_reboot_but_its_wrap_is_not() {
+        let st = |uptime_ms, faults| McuStatus {
+            version: tpg_protocol::ProtocolVersion::new(1, 0).unwrap(),
+            faults,
+            failsafe_timeout_ms: 20,
+            uptime_ms,
+        };
+        let e = McuFaults::EMPTY;
+        assert!(!mcu_rebooted(&st(1000, e), &st(1100, e)));
+        assert!(!mcu_rebooted(&st(1000, e), &st(1000, e)));
+        assert!(mcu_rebooted(&st(90_000, e), &st(12, e)));
+        assert!(!mcu_rebooted(&st(u32::MAX - 50, e), &st(40, e)), "the wrap");
+        assert!(mcu_rebooted(&st(5000, e), &st(6000, McuFaults::WATCHDOG_RESET)));
+        let w = McuFaults::WATCHDOG_RESET;
+        assert!(!mcu_rebooted(&st(5000, w), &st(6000, w)), "still latched");
+    }
 
     #[test]
     fn sequence_comparison_wraps() {
