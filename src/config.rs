@@ -11,7 +11,7 @@
 //! | `[telemetry]` | [`TelemetryConfig`]                | queue sizes, decimation, drain period, records|
 //! | `[reload]`    | [`ReloadConfig`]                   | watch the file for changes                    |
 //! | `[metrics]`   | [`MetricsConfig`]                  | the optional Prometheus endpoint              |
-//! | `[gripper]`   | [`GripperConfig`]                  | grip / release positions                      |
+//! | `[gripper]`   | [`GripperConfig`]                  | grip / release positions, homing at start     |
 //! | `[motion]`    | [`MotionConfig`]                   | what a trajectory may ask of the cylinder     |
 //! | `[[finger]]`  | [`FingerConfig`] × 3               | calibration, controller, limits, safe output  |
 //! | `[sim]`       | [`McuConfig`]                      | the built-in simulated gripper (`--sim`)      |
@@ -453,6 +453,11 @@ pub struct GripperConfig {
     /// Stroke per finger when released, mm, inside each finger's soft limits. Default 5 mm (open,
     /// clear of the cap-side end stop).
     pub release_mm: [f64; FINGERS],
+    /// Home every finger once at start-up, once link-up is done and every finger has fed back
+    /// (`[finger.homing]`). Default `false`: homing moves the fingers, and start-up must not move
+    /// a finger unless the configuration says so; a rig with `homing.required = true` usually
+    /// sets it. Read at start-up only (a reload does not home).
+    pub home_on_start: bool,
 }
 
 impl Default for GripperConfig {
@@ -460,6 +465,7 @@ impl Default for GripperConfig {
         Self {
             grip_mm: [45.0; FINGERS],
             release_mm: [5.0; FINGERS],
+            home_on_start: false,
         }
     }
 }

@@ -189,6 +189,7 @@ fn live_line(s: &EngineStatus, phase: &str, tty: bool) {
         let state = match f.state {
             FingerState::Idle => "idle".to_string(),
             FingerState::Tracking => "track".to_string(),
+            FingerState::Homing => "homing".to_string(),
             FingerState::Fault(r) => format!("FAULT {}", r.name()),
         };
         line.push_str(&format!(

@@ -109,6 +109,20 @@ enum Cmd {
         #[command(flatten)]
         json: JsonFlag,
     },
+    /// Home one finger or all: drive to the retracted end stop, set the encoder zero there, back
+    /// off and hold (`[finger.homing]`, docs/operating.md "Homing"). Waits until homing has
+    /// finished and prints each finger's result, or the named fault (exit 1).
+    Home {
+        /// Finger index 0–2 (default: all).
+        #[arg(long, short)]
+        finger: Option<usize>,
+        /// Give up waiting after this long, s (the daemon's own `homing.timeout_ms` normally ends
+        /// it first).
+        #[arg(long, default_value_t = 120.0)]
+        timeout_s: f64,
+        #[command(flatten)]
+        json: JsonFlag,
+    },
     /// Re-read the config and apply it live (like `systemctl reload tpgd`).
     Reload(JsonFlag),
     /// RT latency histograms and counters.
@@ -309,6 +323,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
             check_finger(*finger)?;
             (Request::Reset { finger: *finger }, json.json)
         }
+        Cmd::Home { finger, json, .. } => {
+            check_finger(*finger)?;
+            (Request::Home { finger: *finger }, json.json)
+        }
         Cmd::Reload(j) => (Request::Reload {}, j.json),
         Cmd::Stats { json, .. } => (Request::Stats {}, json.json),
         Cmd::Record { seconds, .. } => (Request::Record { seconds: *seconds }, false),
@@ -363,6 +381,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
         (Ok(()), Some(why)) => Err(Failure::Other(anyhow::anyhow!("{why}"))),
         (Ok(()), None) => Ok(()),
     };
+    if let (Cmd::Home {
+        finger, timeout_s, ..
+    }, Reply::Ack(a)) = (&cli.cmd, &reply)
+    {
+        if !json {
+            outln!("home: started at cycle {}", a.cycle);
+        }
+        return rt.block_on(wait_homed(&socket, *finger, *timeout_s, json));
+    }
     if json {
         return done(print_json(&reply));
     }
@@ -390,6 +417,87 @@ fn run(cli: Cli) -> Result<(), Failure> {
     Ok(())
 }
 
+/// `home`: polls `status` until no addressed finger is homing, then prints each one's result.
+async fn wait_homed(
+    socket: &Path,
+    finger: Option<usize>,
+    timeout_s: f64,
+    json: bool,
+) -> Result<(), Failure> {
+    let deadline = std::time::Instant::now()
+        + std::time::Duration::from_secs_f64(timeout_s.clamp(0.0, 86_400.0));
+    let addressed = |i: usize| finger.is_none_or(|f| f == i);
+    loop {
+        let reply = api::call(socket, &Request::Status {})
+            .await
+            .map_err(|e| match e {
+                e @ ClientError::Connect { .. } => Failure::Unreachable(e.into()),
+                e => Failure::Other(e.into()),
+            })?;
+        let Reply::Status(s) = reply else {
+            return Err(Failure::Other(anyhow::anyhow!(
+                "unexpected reply to status: {reply:?}"
+            )));
+        };
+        let fingers: Vec<&api::FingerReport> =
+            s.fingers.iter().filter(|f| addressed(f.index)).collect();
+        let homing = fingers
+            .iter()
+            .any(|f| f.state == tpgd::finger::FingerState::Homing);
+        if !homing {
+            if json {
+                let v: Vec<serde_json::Value> = fingers
+                    .iter()
+                    .map(|f| {
+                        serde_json::json!({
+                            "finger": f.index,
+                            "homing": f.homing,
+                            "fault": f.fault,
+                            "position_mm": f.position_mm,
+                        })
+                    })
+                    .collect();
+                outln!("{}", serde_json::Value::Array(v));
+            }
+            let mut failed = Vec::new();
+            for f in &fingers {
+                match (&f.fault, f.homing.as_str()) {
+                    (None, "homed") => {
+                        if !json {
+                            outln!(
+                                "finger {}: homed, holding at {} mm",
+                                f.index,
+                                num(f.position_mm, 3)
+                            );
+                        }
+                    }
+                    (Some(fault), _) => failed.push(format!("finger {}: {fault}", f.index)),
+                    (None, other) => failed.push(format!(
+                        "finger {}: stopped without finishing ({other}; aborted by a hold, a \
+                         reboot of the MCU or another request)",
+                        f.index
+                    )),
+                }
+            }
+            if failed.is_empty() {
+                return Ok(());
+            }
+            return Err(Failure::Other(anyhow::anyhow!(
+                "homing failed: {} (the finger holds; see docs/operating.md \"Homing\", then \
+                 `tpgctl reset` and `tpgctl home` again)",
+                failed.join("; ")
+            )));
+        }
+        if std::time::Instant::now() > deadline {
+            return Err(Failure::Other(anyhow::anyhow!(
+                "home: still homing after {timeout_s} s; the daemon's homing.timeout_ms ends it: \
+                 see `tpgctl status`"
+            )));
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+}
+
 fn print_json(reply: &Reply) -> Result<(), Failure> {
     let s = serde_json::to_string_pretty(reply).context("encoding the reply")?;
     outln!("{s}");
@@ -408,6 +516,7 @@ fn state_text(s: &tpgd::finger::FingerState) -> String {
     match s {
         Idle => "idle".into(),
         Tracking => "tracking".into(),
+        Homing => "homing".into(),
         Fault(r) => format!("fault({r:?})"),
     }
 }
@@ -421,9 +530,10 @@ fn print_status(s: &api::StatusReport) {
         if s.estop { "LATCHED" } else { "off" }
     );
     outln!(
-        "{:<6} {:<22} {:>9} {:>9} {:>8} {:>8} {:>7} {:>7} {:>8} {:>8} {:>11}  fault",
+        "{:<6} {:<22} {:<13} {:>9} {:>9} {:>8} {:>8} {:>7} {:>7} {:>8} {:>8} {:>11}  fault",
         "finger",
         "state",
+        "homing",
         "pos mm",
         "ref mm",
         "err mm",
@@ -436,11 +546,16 @@ fn print_status(s: &api::StatusReport) {
     );
     for f in &s.fingers {
         outln!(
-            "{:<6} {:<22} {:>9} {:>9} {:>8} {:>8} {:>7} {:>7} {:>8} {:>8} {:>11}  {}",
+            "{:<6} {:<22} {:<13} {:>9} {:>9} {:>8} {:>8} {:>7} {:>7} {:>8} {:>8} {:>11}  {}",
             f.index,
             match &f.stop_reaction {
                 Some(r) => format!("{} [{r}]", state_text(&f.state)),
                 None => state_text(&f.state),
+            },
+            if f.homing_required && f.homing != "homed" {
+                format!("{} (req)", f.homing)
+            } else {
+                f.homing.clone()
             },
             num(f.position_mm, 3),
             num(f.reference_mm, 3),

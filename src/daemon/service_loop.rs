@@ -70,6 +70,8 @@ impl ServiceLoop {
             }
         };
         let mut ready = false;
+        // `[gripper] home_on_start`: home every finger once, after link-up and the first feedback.
+        let mut home_pending = cfg.gripper.home_on_start;
         let mut stopping: Option<&'static str> = None;
         let mut batch = Vec::new();
         let mut events = Vec::new();
@@ -120,6 +122,19 @@ impl ServiceLoop {
                 tracing::info!("first feedback from all fingers: ready");
                 let _ = h.notifier.ready();
                 let _ = h.notifier.status(&self.status_text(&h.status()));
+            }
+            if home_pending && ready && stopping.is_none() && !h.status().linking_up {
+                use crate::rt::channels::{EngineCommand, Target};
+                match h.engine.submit(EngineCommand::Home {
+                    target: Target::All,
+                }) {
+                    Ok(id) => {
+                        home_pending = false;
+                        tracing::info!(id, "home_on_start: homing every finger");
+                    }
+                    // A full queue: again at the next drain.
+                    Err(e) => tracing::debug!("home_on_start: {e}; retrying"),
+                }
             }
             if rt_thread.is_finished() {
                 if stopping.is_none() {
@@ -280,6 +295,16 @@ fn log_event(ev: &EngineEvent, overruns: &mut OverrunLog) {
             ),
             _ => tracing::info!(finger = finger.index(), cycle, ?from, ?to, "finger state"),
         },
+        EngineEvent::Homing {
+            finger,
+            cycle,
+            event,
+        } => log_homing(finger.index(), cycle, event),
+        EngineEvent::HomeLost { cycle, reason } => tracing::warn!(
+            cycle,
+            ?reason,
+            "every finger is not homed any more: run `tpgctl home`"
+        ),
         EngineEvent::SegmentStarted {
             finger,
             cycle,
@@ -311,6 +336,36 @@ fn log_event(ev: &EngineEvent, overruns: &mut OverrunLog) {
     }
 }
 
+/// The journal line of one homing step.
+fn log_homing(finger: usize, cycle: u64, event: crate::control::homing::HomingEvent) {
+    use crate::control::homing::HomingEvent;
+    match event {
+        HomingEvent::Started => tracing::info!(finger, cycle, "homing: started"),
+        HomingEvent::StopFound {
+            encoder_count,
+            zero_count,
+            home_mm,
+        } => tracing::info!(
+            finger,
+            cycle,
+            encoder_count,
+            zero_count,
+            home_mm,
+            "homing: end stop detected at count {encoder_count}; zero set to {zero_count} (the \
+             stop reads {home_mm} mm)"
+        ),
+        HomingEvent::Done { position_mm } => tracing::info!(
+            finger,
+            cycle,
+            position_mm,
+            "homing: done, backed off and holding"
+        ),
+        HomingEvent::Failed(fault) => {
+            tracing::warn!(finger, cycle, ?fault, "homing: failed, the finger holds")
+        }
+    }
+}
+
 /// The STATUS= line: the fingers' states and the loop's health, e.g.
 /// `f0 tracking 30.0 mm | f1 fault(stale_feedback) | f2 idle; cycle 12000, overruns 0`.
 pub fn status_line(s: &EngineStatus, degraded: bool) -> String {
@@ -330,6 +385,7 @@ pub fn status_line(s: &EngineStatus, degraded: bool) -> String {
             FingerState::Tracking => {
                 out.push_str(&format!("f{i} tracking {:.1} mm", f.position_mm))
             }
+            FingerState::Homing => out.push_str(&format!("f{i} {}", f.homing.name())),
             FingerState::Fault(r) => out.push_str(&format!("f{i} fault({})", r.name())),
         }
     }

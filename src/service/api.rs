@@ -83,6 +83,13 @@ pub enum Request {
         #[serde(default)]
         finger: Option<usize>,
     },
+    /// Start homing (`[finger.homing]`): seek the retracted end stop, set the encoder zero, back
+    /// off and hold. Acknowledged when it starts; `status` shows its progress.
+    Home {
+        /// Finger index 0–2; absent: all fingers.
+        #[serde(default)]
+        finger: Option<usize>,
+    },
     /// Re-read the config file and apply it live, like SIGHUP.
     Reload {},
     /// RT latency histograms and counters.
@@ -111,6 +118,7 @@ impl Request {
             Request::Trajectory { .. } => "trajectory",
             Request::Estop {} => "estop",
             Request::Reset { .. } => "reset",
+            Request::Home { .. } => "home",
             Request::Reload {} => "reload",
             Request::Stats {} => "stats",
             Request::Record { .. } => "record",
@@ -141,7 +149,7 @@ impl Request {
                 finger_ok(*finger)?;
                 trajectory.validate()
             }
-            Request::Reset { finger: Some(f) } => finger_ok(*f),
+            Request::Reset { finger: Some(f) } | Request::Home { finger: Some(f) } => finger_ok(*f),
             Request::Record { seconds } => {
                 if seconds.is_finite() && *seconds > 0.0 && *seconds <= MAX_RECORD_S {
                     Ok(())
@@ -332,6 +340,11 @@ pub enum Command {
         /// `None`: all and the e-stop.
         finger: Option<usize>,
     },
+    /// Start homing.
+    Home {
+        /// `None`: all.
+        finger: Option<usize>,
+    },
 }
 
 impl Command {
@@ -344,6 +357,7 @@ impl Command {
             Command::Trajectory { .. } => "trajectory",
             Command::Estop => "estop",
             Command::Reset { .. } => "reset",
+            Command::Home { .. } => "home",
         }
     }
 }
@@ -505,7 +519,7 @@ pub fn check_motion(
                 }
             }
         }
-        Command::Estop | Command::Reset { .. } => Ok(()),
+        Command::Estop | Command::Reset { .. } | Command::Home { .. } => Ok(()),
     }
 }
 
@@ -686,6 +700,12 @@ pub struct FingerReport {
     /// Times the controller re-opened its envelope around the error.
     #[serde(default)]
     pub bound_reopens: u32,
+    /// `"not_homed"`, `"seeking"`, `"backing_off"` or `"homed"` (`[finger.homing]`).
+    #[serde(default)]
+    pub homing: String,
+    /// `homing.required`: position commands are refused until the finger is homed.
+    #[serde(default)]
+    pub homing_required: bool,
 }
 
 /// The link part of a [`StatusReport`].
@@ -955,6 +975,10 @@ pub async fn handle_request<B: Backend>(backend: &B, req: Request) -> Reply {
         Request::Estop {} => backend.command(Command::Estop).await.map(Reply::Ack),
         Request::Reset { finger } => backend
             .command(Command::Reset { finger })
+            .await
+            .map(Reply::Ack),
+        Request::Home { finger } => backend
+            .command(Command::Home { finger })
             .await
             .map(Reply::Ack),
         Request::Reload {} => backend.reload().await.map(Reply::Reload),

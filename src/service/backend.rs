@@ -72,6 +72,24 @@ fn event_to_ack(ev: EngineEvent, command: &str) -> Result<Ack, ApiError> {
             ),
         )),
         EngineEvent::Rejected {
+            id,
+            cycle,
+            reason: reason @ (RejectReason::NotHomed | RejectReason::Homing),
+            ..
+        } => Err(ApiError::new(
+            ErrorKind::Rejected,
+            format!(
+                "{command}: refused by the RT loop at cycle {cycle} (request {id}): {}",
+                if reason == RejectReason::Homing {
+                    "a finger it addresses is homing; wait for `tpgctl home` to finish (or \
+                     `tpgctl estop` to stop it)"
+                } else {
+                    "a finger it addresses is not homed and its [finger.homing] required = true; \
+                     run `tpgctl home` first"
+                }
+            ),
+        )),
+        EngineEvent::Rejected {
             id, cycle, reason, ..
         } => Err(ApiError::new(
             ErrorKind::Rejected,
@@ -84,6 +102,55 @@ fn event_to_ack(ev: EngineEvent, command: &str) -> Result<Ack, ApiError> {
             format!("{command}: unexpected acknowledgement {other:?}"),
         )),
     }
+}
+
+/// The fingers a position command addresses (None: not a position command).
+fn position_fingers(cmd: &Command) -> Option<[bool; api::FINGERS]> {
+    Some(match cmd {
+        Command::Move { finger: None, .. } | Command::Grip | Command::Release => {
+            [true; api::FINGERS]
+        }
+        Command::Move {
+            finger: Some(i), ..
+        }
+        | Command::Trajectory { finger: i, .. } => std::array::from_fn(|k| k == *i),
+        Command::Estop | Command::Reset { .. } | Command::Home { .. } => return None,
+    })
+}
+
+/// A position command to a finger that must be homed first, or that is homing, is refused here
+/// with the finger named (the RT loop refuses it too, should the status have changed since).
+fn check_homed(cmd: &Command, status: &crate::rt::channels::EngineStatus) -> Result<(), ApiError> {
+    use crate::control::homing::HomingStatus;
+    let Some(addressed) = position_fingers(cmd) else {
+        return Ok(());
+    };
+    let name = cmd.name();
+    for (i, f) in status.fingers.iter().enumerate() {
+        if !addressed[i] || matches!(f.state, FingerState::Fault(_)) {
+            continue;
+        }
+        if matches!(f.homing, HomingStatus::Homing(_)) {
+            return Err(ApiError::new(
+                ErrorKind::Rejected,
+                format!(
+                    "{name}: finger {i} is homing ({}); wait for `tpgctl home` to finish (or \
+                     `tpgctl estop` to stop it)",
+                    f.homing.name()
+                ),
+            ));
+        }
+        if f.homing_required && f.homing != HomingStatus::Homed {
+            return Err(ApiError::new(
+                ErrorKind::Rejected,
+                format!(
+                    "{name}: finger {i} is not homed (finger[{i}].homing.required = true): run \
+                     `tpgctl home --finger {i}` (or `tpgctl home` for all) first"
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn num(v: f64) -> Option<f64> {
@@ -128,6 +195,9 @@ impl DaemonBackend {
             }
             Command::Estop => EngineCommand::EStop,
             Command::Reset { finger } => EngineCommand::Reset {
+                target: Self::target(*finger)?,
+            },
+            Command::Home { finger } => EngineCommand::Home {
                 target: Self::target(*finger)?,
             },
         })
@@ -175,6 +245,8 @@ impl Backend for DaemonBackend {
                     stop_reaction: f.stop.map(|a| a.name().to_string()),
                     bound_exits: f.bound_exits,
                     bound_reopens: f.bound_reopens,
+                    homing: f.homing.name().to_string(),
+                    homing_required: f.homing_required,
                 }
             })
             .collect();
@@ -232,6 +304,7 @@ impl Backend for DaemonBackend {
                 0.0
             }
         })?;
+        check_homed(&cmd, &status)?;
         let ec = self.engine_command(&cmd)?;
         let ev = self
             .h

@@ -261,15 +261,16 @@ impl Collector for Snapshot {
         family(
             e,
             "finger_mode",
-            "1 for the finger's current mode (idle, tracking, fault)",
+            "1 for the finger's current mode (idle, tracking, homing, fault)",
             MetricType::Gauge,
             s.fingers.iter().enumerate().flat_map(|(i, f)| {
                 let now = match f.state {
                     FingerState::Idle => "idle",
                     FingerState::Tracking => "tracking",
+                    FingerState::Homing => "homing",
                     FingerState::Fault(_) => "fault",
                 };
-                ["idle", "tracking", "fault"].map(|m| {
+                ["idle", "tracking", "homing", "fault"].map(|m| {
                     let mut l = finger_label(i);
                     l.push(("mode", m.to_string()));
                     (l, ConstGauge::new(i64::from(m == now)))

@@ -240,7 +240,8 @@ pub enum RejectReason {
     Expired,
     /// A position command to a finger with `homing.required` that is not homed: home it first.
     NotHomed,
-    /// A position command to a finger that is homing: wait for it to finish (or `hold` to abort).
+    /// A position command to a finger that is homing: wait for it to finish (a `Hold` or an
+    /// e-stop aborts it).
     Homing,
     /// Homing asked for while link-up runs (the valves are not enabled yet).
     LinkingUp,
