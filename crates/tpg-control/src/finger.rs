@@ -1442,7 +1442,7 @@ impl Finger {
             HomingStep::Done => {
                 self.state = FingerState::Idle;
                 if self.config.stop.idle == StopAction::Hold {
-                    // Carry on with the back-off's hold (its target and integrals): no bump.
+                    // Carry on with the back-off's hold, its target and integrals: no bump.
                     self.stop = Some(StopAction::Hold);
                 } else {
                     self.begin_stop();

@@ -44,10 +44,11 @@ pub struct HomingParams {
     /// arbitrary count after every MCU power-up, sets it `true` (docs/commissioning.md).
     pub required: bool,
     /// Valve opening towards retraction while seeking, V from the open-loop output
-    /// (`stop.null_v`, else `safe_output_v`), in (0, 5]. Default 1.5 V: well past the MPYE-5's
-    /// overlap (the simulator's valve passes ~1 % of its flow at 0.36 V) so that the stop is reached
-    /// in a second or two from full extension even against twice the nominal friction, and far
-    /// from the 5 V of full flow (~2 m/s) so the piston meets the stop gently.
+    /// (`stop.null_v`, else `safe_output_v`), in (0, 5]. Default 1 V: well past the MPYE-5's
+    /// overlap (the simulator's valve passes ~1 % of its flow at 0.36 V) and past a valve null
+    /// 0.3 V off centre, so that the stop is reached within half a second from full extension
+    /// even against twice the nominal friction and 40 N (tests/homing_engine.rs), and a fifth of
+    /// the 5 V of full flow (~2 m/s) so the piston meets the stop slower.
     pub seek_offset_v: f64,
     /// The driving chamber (B, rod side) must exceed chamber A by this much at the stop, kPa.
     /// Default 150: a quarter of the nominal 600 kPa supply, a third of a low 450 kPa one; with
@@ -71,8 +72,9 @@ pub struct HomingParams {
     /// clear of the stop so the hold does not press into it, well inside the default
     /// `release_mm` of 5 mm.
     pub backoff_mm: f64,
-    /// The back-off is done within this of its target, mm. Default 0.5 (about three counts of
-    /// the default calibration).
+    /// The back-off is done within this of its target, mm. Default 0.2 (one count of the default
+    /// calibration and a little): the hold, which carries on at the target afterwards, has
+    /// converged, so the finger does not creep on once homing has reported done.
     pub backoff_tolerance_mm: f64,
     /// Moving this far towards extension while seeking retraction is a fault, mm. Default 3 mm:
     /// more than a bounce off the stop, less than a runaway.
@@ -83,14 +85,14 @@ impl Default for HomingParams {
     fn default() -> Self {
         Self {
             required: false,
-            seek_offset_v: 1.5,
+            seek_offset_v: 1.0,
             pressure_rise_kpa: 150.0,
             pressure_hold_kpa: 15.0,
             still_ms: 200.0,
             timeout_ms: 10_000.0,
             home_mm: 0.0,
             backoff_mm: 2.0,
-            backoff_tolerance_mm: 0.5,
+            backoff_tolerance_mm: 0.2,
             wrong_direction_mm: 3.0,
         }
     }
@@ -574,7 +576,7 @@ mod tests {
         for _ in 0..500 {
             assert_eq!(h.step(Some(&sample(0, 0.0, 600.0))), HomingStep::Backoff);
         }
-        // At 13 counts = 1.95 mm, within 0.5 mm of 2 mm: done after the still window.
+        // At 13 counts = 1.95 mm, within 0.2 mm of 2 mm: done after the still window.
         let mut k = 0;
         loop {
             k += 1;
