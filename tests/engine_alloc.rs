@@ -357,3 +357,114 @@ fn enable_toggling_holds_and_the_valve_reasons_allocate_nothing() {
     used.1 += frees() - f0;
     assert_eq!(used, (0, 0), "allocations, frees");
 }
+
+#[test]
+fn homing_its_refusals_faults_and_a_lost_home_allocate_nothing() {
+    // Homing on the RT side: the seek, the stop detection and the zero, the back-off hold, the
+    // journal events, position commands refused while homing and before it (`homing.required`),
+    // a hold aborting a homing, a homing that faults (no supply on finger 2), an MCU reboot that
+    // clears `homed`; all counted on this thread, which runs the whole cycle.
+    let mut cfg = sim_config().into_inner();
+    for (i, f) in cfg.sim.fingers.iter_mut().enumerate() {
+        f.calibration.encoder.zero_count = 4321 * (i as i32 + 1);
+        f.initial_position_mm = 30.0;
+    }
+    cfg.sim.fingers[2].plant.gas.supply_gauge_kpa = 1.0;
+    cfg.finger[0].homing.required = true;
+    let cfg = cfg.check("test").unwrap();
+    let mut r = rig(&cfg);
+    r.engine.run_cycles(100);
+    let mut events = Vec::new();
+    let mut seen = Vec::new();
+    let mut drain = |r: &common::Rig, seen: &mut Vec<String>| {
+        r.service.drain_events(&mut events);
+        for e in events.drain(..) {
+            seen.push(format!("{e:?}"));
+        }
+        let mut samples = Vec::new();
+        r.service.drain_samples(&mut samples);
+        r.service.drain_handbacks(drop);
+    };
+    drain(&r, &mut seen);
+    let mut used = (0u64, 0u64);
+    let mut count = |r: &mut common::Rig, n: u64| {
+        let (a0, f0) = (allocs(), frees());
+        r.engine.run_cycles(n);
+        used.0 += allocs() - a0;
+        used.1 += frees() - f0;
+    };
+    let move_all = || EngineCommand::Move {
+        target: Target::All,
+        position_mm: 10.0,
+    };
+    for round in 0..2 {
+        r.service.submit(move_all()).unwrap(); // refused: finger 0 not homed
+        count(&mut r, 5);
+        r.service
+            .submit(EngineCommand::Home {
+                target: Target::All,
+            })
+            .unwrap();
+        count(&mut r, 10);
+        r.service.submit(move_all()).unwrap(); // refused: homing
+        for _ in 0..10 {
+            count(&mut r, 1000);
+            drain(&r, &mut seen);
+        }
+        assert!(
+            r.engine.fingers()[0].homed() && r.engine.fingers()[1].homed(),
+            "round {round}: {:?}",
+            r.engine.fingers().iter().map(|f| f.state()).collect::<Vec<_>>()
+        );
+        r.service.submit(move_all()).unwrap(); // finger 2 faulted: skipped
+        count(&mut r, 500);
+        // Home finger 1 again and abort it with a hold.
+        r.service
+            .submit(EngineCommand::Home {
+                target: Target::One(FingerId::ALL[1]),
+            })
+            .unwrap();
+        count(&mut r, 100);
+        r.service
+            .submit(EngineCommand::Hold {
+                target: Target::One(FingerId::ALL[1]),
+            })
+            .unwrap();
+        count(&mut r, 100);
+        r.service
+            .submit(EngineCommand::Reset {
+                target: Target::All,
+            })
+            .unwrap();
+        count(&mut r, 100);
+        drain(&r, &mut seen);
+        if round == 0 {
+            // The MCU reboots (built off the counted region): homed is lost.
+            let core = tpgd::sim::mcu::McuCore::new(&cfg.sim).unwrap();
+            r.engine.link_mut().core = core;
+            count(&mut r, 50);
+            drain(&r, &mut seen);
+            assert!(!r.engine.fingers()[0].homed());
+            // Its counts jumped (encoder_jump): reset before homing again.
+            r.service
+                .submit(EngineCommand::Reset {
+                    target: Target::All,
+                })
+                .unwrap();
+            count(&mut r, 100);
+            drain(&r, &mut seen);
+        }
+    }
+    let has = |what: &str| seen.iter().any(|e| e.contains(what));
+    for what in [
+        "NotHomed",
+        "reason: Homing",
+        "StopFound",
+        "Done",
+        "NoPressureRise",
+        "McuRebooted",
+    ] {
+        assert!(has(what), "no {what} event: {seen:?}");
+    }
+    assert_eq!(used, (0, 0), "allocations, frees");
+}
