@@ -1484,6 +1484,15 @@ mod tests {
             ),
             (Box::new(|c| c.api.estop_slots = 0), "api.estop_slots"),
             (
+                Box::new(|c| c.finger[1].homing.still_ms = 0.0),
+                "finger[1].homing.still_ms",
+            ),
+            (
+                // home_mm + backoff_mm = 80 mm, beyond soft_max_mm = 75.
+                Box::new(|c| c.finger[2].homing.backoff_mm = 80.0),
+                "finger[2].homing.backoff_mm",
+            ),
+            (
                 Box::new(|c| c.api.idle_timeout_ms = 5),
                 "api.idle_timeout_ms",
             ),

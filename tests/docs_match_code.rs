@@ -278,3 +278,33 @@ fn api_md_names_the_links_counters_and_the_records_columns() {
         "docs/api.md `record` lists {listed:?}; the schema is {schema:?}"
     );
 }
+
+#[test]
+fn api_md_documents_home_and_every_homing_state() {
+    use tpgd::control::homing::{HomingPhase, HomingStatus};
+    let reqs = section(API, "## Requests");
+    assert!(
+        reqs.contains("| `home` | `finger` (0–2, optional: all)"),
+        "docs/api.md's request table must list `home`"
+    );
+    let request: tpgd::service::api::Request =
+        serde_json::from_str(r#"{"cmd":"home","finger":1}"#).unwrap();
+    assert_eq!(request.name(), "home");
+    let b = bullet(API, "`homing`:");
+    let listed: BTreeSet<&str> = backticked(b)
+        .into_iter()
+        .map(|w| w.trim_matches('"'))
+        .collect();
+    for s in [
+        HomingStatus::NotHomed,
+        HomingStatus::Homing(HomingPhase::Seek),
+        HomingStatus::Homing(HomingPhase::Backoff),
+        HomingStatus::Homed,
+    ] {
+        assert!(
+            listed.contains(s.name()),
+            "docs/api.md `homing` does not list `{}` ({listed:?})",
+            s.name()
+        );
+    }
+}

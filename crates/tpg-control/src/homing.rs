@@ -41,7 +41,7 @@ pub struct HomingParams {
     /// Position commands (move, grip, release, trajectories) to a finger that is not homed are
     /// refused. Default `false`, so the simulator (whose encoder zero is right at power-up) and
     /// the shipped configs run without homing; a real rig, whose incremental encoder starts at an
-    /// arbitrary count after every MCU power-up, sets it `true` (docs/commissioning.md).
+    /// arbitrary count after every MCU power-up, sets it `true` (docs/operating.md "Homing").
     pub required: bool,
     /// Valve opening towards retraction while seeking, V from the open-loop output
     /// (`stop.null_v`, else `safe_output_v`), in (0, 5]. Default 1 V: well past the MPYE-5's
