@@ -1675,6 +1675,17 @@ mod tests {
 
     /// The acknowledgement names a command by the same word the request used.
     #[test]
+    fn home_names_a_bad_finger() {
+        let e = parse_request(r#"{"cmd":"home","finger":3}"#).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::BadValue);
+        assert!(e.message.contains("finger = 3"), "{e}");
+        parse_request(r#"{"cmd":"home","finger":2}"#)
+            .unwrap()
+            .validate()
+            .unwrap();
+    }
+
+    #[test]
     fn command_names_are_the_request_names() {
         let step = Trajectory::Step {
             to_mm: 1.0,
@@ -1708,6 +1719,10 @@ mod tests {
             (
                 Request::Reset { finger: None },
                 Command::Reset { finger: None },
+            ),
+            (
+                Request::Home { finger: Some(2) },
+                Command::Home { finger: Some(2) },
             ),
         ];
         for (request, command) in pairs {
@@ -1778,6 +1793,7 @@ mod tests {
             r#"{"cmd":"trajectory","finger":0,"trajectory":{"kind":"step","to_mm":10}}"#,
             r#"{"cmd":"estop"}"#,
             r#"{"cmd":"reset"}"#,
+            r#"{"cmd":"home"}"#,
             r#"{"cmd":"reload"}"#,
             r#"{"cmd":"stats"}"#,
             r#"{"cmd":"record","seconds":1}"#,
@@ -1789,7 +1805,9 @@ mod tests {
             seen.insert(req.name());
             for stray in ["finger_typo", "path", "finger"] {
                 // `finger` is a real field of move, trajectory and reset.
-                if stray == "finger" && ["move", "trajectory", "reset"].contains(&req.name()) {
+                if stray == "finger"
+                    && ["move", "trajectory", "reset", "home"].contains(&req.name())
+                {
                     continue;
                 }
                 let bad = format!("{},\"{stray}\":0}}", &line[..line.len() - 1]);
@@ -1803,7 +1821,7 @@ mod tests {
         }
         assert_eq!(
             seen.len(),
-            11,
+            12,
             "a command is missing from this test: {seen:?}"
         );
         // Inside the trajectory too.
