@@ -52,8 +52,7 @@ fn home(r: &mut Rig, target: Target, max_cycles: u64) -> (Vec<EngineEvent>, u64)
         r.engine.run_cycle();
         evs.extend(events(r));
         if k > 2
-            && r
-                .engine
+            && r.engine
                 .fingers()
                 .iter()
                 .all(|f| f.state() != FingerState::Homing)
@@ -123,10 +122,7 @@ fn homes_and_reads_true(cfg: &CheckedConfig, what: &str) -> [u64; FINGERS] {
         let count_mm = f.calibration().mm_per_count_at(2.0);
         let (read, truth) = (f.position_mm(), true_mm(&r, i));
         // What the finger reads at the true stop (the sim's count at 0 mm).
-        let sim_cal = tpgd::calibration::Calibration::new(
-            &cfg.sim.fingers[i].calibration,
-        )
-        .unwrap();
+        let sim_cal = tpgd::calibration::Calibration::new(&cfg.sim.fingers[i].calibration).unwrap();
         let at_stop = f.calibration().mm_from_counts(sim_cal.counts_from_mm(0.0));
         println!(
             "{what}: finger {i} homed in {} ms (stop found after {} ms); the stop reads \
@@ -149,7 +145,10 @@ fn homes_and_reads_true(cfg: &CheckedConfig, what: &str) -> [u64; FINGERS] {
             (read - 2.0).abs() <= 0.2 + count_mm + 1e-9,
             "{what}: finger {i} backed off to {read} mm, not 2 ± 0.2 mm (± the count it may slip)"
         );
-        assert!(truth > 0.5, "{what}: finger {i} still at the stop ({truth} mm)");
+        assert!(
+            truth > 0.5,
+            "{what}: finger {i} still at the stop ({truth} mm)"
+        );
         // The hold hunts by a count or two under stick-slip (docs/operating.md "The hold"):
         // still means within three counts.
         assert!(
@@ -233,10 +232,16 @@ fn homing_finds_the_stop_on_plants_far_from_the_default() {
 #[test]
 /// (The simulator refuses a supply of 0: 1 kPa gauge is none for the finger.)
 fn no_supply_is_named_and_the_finger_holds_where_it_stopped() {
-    let cfg = config([30.0, 30.0, 30.0], |c| c.sim.fingers[1].plant.gas.supply_gauge_kpa = 1.0);
+    let cfg = config([30.0, 30.0, 30.0], |c| {
+        c.sim.fingers[1].plant.gas.supply_gauge_kpa = 1.0
+    });
     let mut r = rig(&cfg);
     r.engine.run_cycles(50);
-    let (evs, _) = home(&mut r, Target::One(tpgd::protocol::FingerId::ALL[1]), 20_000);
+    let (evs, _) = home(
+        &mut r,
+        Target::One(tpgd::protocol::FingerId::ALL[1]),
+        20_000,
+    );
     let f = &r.engine.fingers()[1];
     assert_eq!(
         f.state(),
@@ -266,7 +271,11 @@ fn a_reversed_valve_sign_is_caught_before_the_zero_is_set_at_the_wrong_end() {
     let cfg = config([20.0, 20.0, 20.0], |c| c.finger[2].valve_sign = -1);
     let mut r = rig(&cfg);
     r.engine.run_cycles(50);
-    let (_, cycles) = home(&mut r, Target::One(tpgd::protocol::FingerId::ALL[2]), 20_000);
+    let (_, cycles) = home(
+        &mut r,
+        Target::One(tpgd::protocol::FingerId::ALL[2]),
+        20_000,
+    );
     let f = &r.engine.fingers()[2];
     assert_eq!(
         f.state(),
@@ -276,7 +285,10 @@ fn a_reversed_valve_sign_is_caught_before_the_zero_is_set_at_the_wrong_end() {
     assert_eq!(f.stop_reaction(), Some(StopAction::SafeOutput));
     assert_eq!(f.homing_status(), HomingStatus::NotHomed);
     let x = true_mm(&r, 2);
-    assert!(x > 23.0 && x < 35.0, "stopped soon after 3 mm the wrong way: {x} mm");
+    assert!(
+        x > 23.0 && x < 35.0,
+        "stopped soon after 3 mm the wrong way: {x} mm"
+    );
     println!("wrong direction caught after {cycles} cycles at {x:.2} mm");
 }
 
@@ -309,7 +321,9 @@ fn position_commands_wait_for_homing_when_it_is_required() {
     );
     // Homing: moves are refused as homing, the status says which phase.
     r.service
-        .submit(EngineCommand::Home { target: Target::All })
+        .submit(EngineCommand::Home {
+            target: Target::All,
+        })
         .unwrap();
     r.engine.run_cycles(5);
     let st = r.service.status();
@@ -322,7 +336,12 @@ fn position_commands_wait_for_homing_when_it_is_required() {
     for _ in 0..20_000 {
         r.engine.run_cycle();
         events(&r);
-        if r.service.status().fingers.iter().all(|f| f.homing == HomingStatus::Homed) {
+        if r.service
+            .status()
+            .fingers
+            .iter()
+            .all(|f| f.homing == HomingStatus::Homed)
+        {
             break;
         }
     }
@@ -335,7 +354,11 @@ fn position_commands_wait_for_homing_when_it_is_required() {
     assert_eq!(refused(&mut r, move_all()), None, "accepted once homed");
     r.engine.run_cycles(2000);
     for i in 0..FINGERS {
-        assert!((true_mm(&r, i) - 10.0).abs() < 1.0, "finger {i}: {}", true_mm(&r, i));
+        assert!(
+            (true_mm(&r, i) - 10.0).abs() < 1.0,
+            "finger {i}: {}",
+            true_mm(&r, i)
+        );
     }
 }
 

@@ -66,13 +66,19 @@ fn tpgctl_home_then_move_and_move_refused_before_homing() {
     );
     let out = stdout(&o);
     for i in 0..3 {
-        assert!(out.contains(&format!("finger {i}: homed, holding at")), "{out}");
+        assert!(
+            out.contains(&format!("finger {i}: homed, holding at")),
+            "{out}"
+        );
     }
     let s = d.status();
     for i in 0..3 {
         assert_eq!(s["fingers"][i]["homing"], "homed");
         let x = s["fingers"][i]["position_mm"].as_f64().unwrap();
-        assert!((x - 2.0).abs() < 0.6, "finger {i} holds at {x} mm, not near 2 mm");
+        assert!(
+            (x - 2.0).abs() < 0.6,
+            "finger {i} holds at {x} mm, not near 2 mm"
+        );
     }
     // Now move is accepted and the finger gets there.
     let o = d.tpgctl(&["move", "20", "--finger", "1"]);

@@ -40,6 +40,9 @@ impl Backend for Scripted {
             stop_reaction: (state != FingerState::Tracking).then(|| "hold".into()),
             bound_exits: 7 + index as u32,
             bound_reopens: 3,
+            program: None,
+            homing: "not_homed".into(),
+            homing_required: false,
         };
         StatusReport {
             cycle: 1234,

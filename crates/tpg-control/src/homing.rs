@@ -102,7 +102,9 @@ impl HomingParams {
     /// Checks every key for `period_s`; paths are `homing.<field>`.
     pub fn validate(&self, period_s: f64) -> Result<(), ParamError> {
         const P: &str = "homing";
-        if !(self.seek_offset_v.is_finite() && self.seek_offset_v > 0.0 && self.seek_offset_v <= 5.0)
+        if !(self.seek_offset_v.is_finite()
+            && self.seek_offset_v > 0.0
+            && self.seek_offset_v <= 5.0)
         {
             return Err(ParamError::new(
                 P,
@@ -424,7 +426,13 @@ mod tests {
 
     /// A toy plant: the count falls by one every `every` periods until `stop`, chamber B fills
     /// to `supply` kPa with a 50 ms time constant once the piston is there, A vents.
-    fn run_seek(h: &mut Homing, start: i32, stop: i32, every: u32, supply: f64) -> (HomingStep, u32) {
+    fn run_seek(
+        h: &mut Homing,
+        start: i32,
+        stop: i32,
+        every: u32,
+        supply: f64,
+    ) -> (HomingStep, u32) {
         let mut count = start;
         let mut pb = 0.3 * supply;
         let mut pa = 0.4 * supply;
@@ -641,7 +649,10 @@ mod tests {
             assert_eq!(out.homing, HomingStatus::Homing(HomingPhase::Seek));
         }
         let out = f.step(Some(&feedback(count, 0x02)));
-        assert_eq!(out.state, FingerState::Fault(FaultReason::SensorFault(0x02)));
+        assert_eq!(
+            out.state,
+            FingerState::Fault(FaultReason::SensorFault(0x02))
+        );
         assert_eq!(out.stop, Some(StopAction::SafeOutput));
         assert_eq!(out.valve_v, 5.0);
         assert_eq!(out.homing, HomingStatus::NotHomed);
@@ -663,12 +674,18 @@ mod tests {
             }
         }
         assert_eq!(out.state, FingerState::Fault(FaultReason::HomingTimeout));
-        assert_eq!(out.homing_event, Some(HomingEvent::Failed(HomingFault::Timeout)));
+        assert_eq!(
+            out.homing_event,
+            Some(HomingEvent::Failed(HomingFault::Timeout))
+        );
         assert_eq!(out.stop, Some(StopAction::Hold));
         assert_eq!(f.hold_target_mm(), Some(out.position_mm));
         for _ in 0..50 {
             let v = f.step(Some(&feedback(count, 0))).valve_v;
-            assert!((v - 5.0).abs() <= 1.0, "the hold stays within hold_max_v: {v}");
+            assert!(
+                (v - 5.0).abs() <= 1.0,
+                "the hold stays within hold_max_v: {v}"
+            );
         }
         assert!(!f.homed());
     }

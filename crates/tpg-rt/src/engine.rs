@@ -60,6 +60,7 @@
 //!
 //! [`ManualClock`]: super::clock::ManualClock
 
+use tpg_control::excite::{ProgramEnd, StartRefusal};
 use tpg_control::finger::{
     FaultReason, Finger, FingerFeedback, FingerOutput, FingerState, StopAction, SwapOutcome,
 };
@@ -195,6 +196,8 @@ pub struct Engine<L: Link + ?Sized, C: Clock> {
     segments: [Option<u32>; FINGERS],
     outputs: [Option<FingerOutput>; FINGERS],
     retunes: [(u64, u64); FINGERS],
+    /// The last `excite` request per finger (0: none) and how it ended (None: playing or none).
+    programs: [(u64, Option<ProgramEnd>); FINGERS],
     wake_max_ns: u64,
     exec_max_ns: u64,
     last_wake: Option<Wake>,
@@ -258,6 +261,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
             segments: [None; FINGERS],
             outputs: [None; FINGERS],
             retunes: [(0, 0); FINGERS],
+            programs: [(0, None); FINGERS],
             wake_max_ns: 0,
             exec_max_ns: 0,
             last_wake: None,
@@ -609,12 +613,13 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
         });
     }
 
-    /// Which fingers a position command addresses (None: not a position command).
+    /// Which fingers a position command (or an open-loop program) addresses (None: neither).
     fn position_targets(cmd: &EngineCommand) -> Option<[bool; FINGERS]> {
         Some(match cmd {
             EngineCommand::Move { target, .. } => std::array::from_fn(|i| target.includes(i)),
             EngineCommand::MoveEach { positions_mm } => positions_mm.map(|p| p.is_some()),
-            EngineCommand::SetReference { finger, .. } => {
+            // An open-loop program's window is in mm too: it needs the zero as much as a move.
+            EngineCommand::SetReference { finger, .. } | EngineCommand::Excite { finger, .. } => {
                 std::array::from_fn(|i| i == finger.index())
             }
             EngineCommand::SetReferences { references } => {
@@ -713,6 +718,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 | EngineCommand::SetReference { .. }
                 | EngineCommand::SetReferences { .. }
                 | EngineCommand::Hold { .. }
+                | EngineCommand::Excite { .. }
         );
         if (moves_or_refs || matches!(req.command, EngineCommand::Home { .. })) && self.estop {
             return self.reject(req, RejectReason::EStopLatched);
@@ -821,6 +827,35 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                     });
                 }
                 self.applied(id, name);
+            }
+            EngineCommand::Excite { finger, program } => {
+                let i = finger.index();
+                match self.fingers[i].start_program(program) {
+                    Ok((old_program, old_reference)) => {
+                        // A program it superseded ends under its own id.
+                        self.report_program_end(i);
+                        if let Some(p) = old_program {
+                            self.hand_back(Handback::Program(p));
+                        }
+                        self.segments[i] = None;
+                        self.retire(old_reference);
+                        self.programs[i] = (id, None);
+                        self.applied(id, name);
+                    }
+                    Err((program, refusal)) => {
+                        let reason = match refusal {
+                            StartRefusal::Faulted => RejectReason::FingerFaulted,
+                            StartRefusal::NoFeedback => RejectReason::NoFeedback,
+                            StartRefusal::OutsideWindow => RejectReason::OutsideWindow,
+                        };
+                        let req = EngineRequest {
+                            id,
+                            command: EngineCommand::Excite { finger, program },
+                            not_after_ns: None,
+                        };
+                        self.reject(req, reason);
+                    }
+                }
             }
             EngineCommand::Retune { finger, controller } => {
                 let i = finger.index();
@@ -950,6 +985,21 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
         }
     }
 
+    /// Emits finger `i`'s program end, if one is pending, under its request id.
+    fn report_program_end(&mut self, i: usize) {
+        if let Some(end) = self.fingers[i].take_program_end() {
+            self.programs[i].1 = Some(end);
+            self.rt.emit(EngineEvent::ProgramEnded {
+                id: self.programs[i].0,
+                finger: FingerId::ALL[i],
+                cycle: self.cycle,
+                end,
+                segment: self.fingers[i].program_segment() as u32,
+                position_mm: self.fingers[i].position_mm(),
+            });
+        }
+    }
+
     /// Step 4.
     fn step_fingers(&mut self) {
         for i in 0..FINGERS {
@@ -1006,6 +1056,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                     }
                 }
             }
+            self.report_program_end(i);
             self.outputs[i] = Some(out);
         }
         if !self.first_feedback && self.fed.iter().all(|&f| f) {
@@ -1139,6 +1190,9 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 bound_reopens: s.bound_reopens,
                 homing: self.fingers[i].homing_status(),
                 homing_required: self.fingers[i].config().homing.required,
+                program_id: self.programs[i].0,
+                program_segment: self.fingers[i].program_segment() as u32,
+                program_end: self.programs[i].1,
             }
         });
         let status = EngineStatus {
@@ -1174,8 +1228,8 @@ const UPTIME_WRAP_MARGIN_MS: u32 = 60_000;
 /// Whether `now` comes from an MCU that rebooted since `prev`: its uptime went back (except the
 /// wrap after 49.7 days) or it newly reports a watchdog reset.
 fn mcu_rebooted(prev: &McuStatus, now: &McuStatus) -> bool {
-    let wrapped = prev.uptime_ms > u32::MAX - UPTIME_WRAP_MARGIN_MS
-        && now.uptime_ms < UPTIME_WRAP_MARGIN_MS;
+    let wrapped =
+        prev.uptime_ms > u32::MAX - UPTIME_WRAP_MARGIN_MS && now.uptime_ms < UPTIME_WRAP_MARGIN_MS;
     (now.uptime_ms < prev.uptime_ms && !wrapped)
         || (now.faults.contains(McuFaults::WATCHDOG_RESET)
             && !prev.faults.contains(McuFaults::WATCHDOG_RESET))
@@ -1203,7 +1257,10 @@ mod tests {
         assert!(!mcu_rebooted(&st(1000, e), &st(1000, e)));
         assert!(mcu_rebooted(&st(90_000, e), &st(12, e)));
         assert!(!mcu_rebooted(&st(u32::MAX - 50, e), &st(40, e)), "the wrap");
-        assert!(mcu_rebooted(&st(5000, e), &st(6000, McuFaults::WATCHDOG_RESET)));
+        assert!(mcu_rebooted(
+            &st(5000, e),
+            &st(6000, McuFaults::WATCHDOG_RESET)
+        ));
         let w = McuFaults::WATCHDOG_RESET;
         assert!(!mcu_rebooted(&st(5000, w), &st(6000, w)), "still latched");
     }
