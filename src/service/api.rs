@@ -92,6 +92,13 @@ pub enum Request {
         #[serde(default)]
         finger: Option<usize>,
     },
+    /// Start homing (`[finger.homing]`): seek the retracted end stop, set the encoder zero, back
+    /// off and hold. Acknowledged when it starts; `status` shows its progress.
+    Home {
+        /// Finger index 0–2; absent: all fingers.
+        #[serde(default)]
+        finger: Option<usize>,
+    },
     /// Re-read the config file and apply it live, like SIGHUP.
     Reload {},
     /// RT latency histograms and counters.
@@ -121,6 +128,7 @@ impl Request {
             Request::Excite { .. } => "excite",
             Request::Estop {} => "estop",
             Request::Reset { .. } => "reset",
+            Request::Home { .. } => "home",
             Request::Reload {} => "reload",
             Request::Stats {} => "stats",
             Request::Record { .. } => "record",
@@ -160,7 +168,7 @@ impl Request {
                     )
                 })
             }
-            Request::Reset { finger: Some(f) } => finger_ok(*f),
+            Request::Reset { finger: Some(f) } | Request::Home { finger: Some(f) } => finger_ok(*f),
             Request::Record { seconds } => {
                 if seconds.is_finite() && *seconds > 0.0 && *seconds <= MAX_RECORD_S {
                     Ok(())
@@ -358,6 +366,11 @@ pub enum Command {
         /// `None`: all and the e-stop.
         finger: Option<usize>,
     },
+    /// Start homing.
+    Home {
+        /// `None`: all.
+        finger: Option<usize>,
+    },
 }
 
 impl Command {
@@ -371,6 +384,7 @@ impl Command {
             Command::Excite { .. } => "excite",
             Command::Estop => "estop",
             Command::Reset { .. } => "reset",
+            Command::Home { .. } => "home",
         }
     }
 }
@@ -565,7 +579,7 @@ pub fn check_motion(
             }
             Ok(())
         }
-        Command::Estop | Command::Reset { .. } => Ok(()),
+        Command::Estop | Command::Reset { .. } | Command::Home { .. } => Ok(()),
     }
 }
 
@@ -746,6 +760,12 @@ pub struct FingerReport {
     /// Times the controller re-opened its envelope around the error.
     #[serde(default)]
     pub bound_reopens: u32,
+    /// `"not_homed"`, `"seeking"`, `"backing_off"` or `"homed"` (`[finger.homing]`).
+    #[serde(default)]
+    pub homing: String,
+    /// `homing.required`: position commands are refused until the finger is homed.
+    #[serde(default)]
+    pub homing_required: bool,
     /// The last open-loop program started on this finger (`excite`), `null` if none yet.
     #[serde(default)]
     pub program: Option<ProgramReport>,
@@ -1034,6 +1054,10 @@ pub async fn handle_request<B: Backend>(backend: &B, req: Request) -> Reply {
         Request::Estop {} => backend.command(Command::Estop).await.map(Reply::Ack),
         Request::Reset { finger } => backend
             .command(Command::Reset { finger })
+            .await
+            .map(Reply::Ack),
+        Request::Home { finger } => backend
+            .command(Command::Home { finger })
             .await
             .map(Reply::Ack),
         Request::Reload {} => backend.reload().await.map(Reply::Reload),
@@ -1730,6 +1754,17 @@ mod tests {
 
     /// The acknowledgement names a command by the same word the request used.
     #[test]
+    fn home_names_a_bad_finger() {
+        let e = parse_request(r#"{"cmd":"home","finger":3}"#).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::BadValue);
+        assert!(e.message.contains("finger = 3"), "{e}");
+        parse_request(r#"{"cmd":"home","finger":2}"#)
+            .unwrap()
+            .validate()
+            .unwrap();
+    }
+
+    #[test]
     fn command_names_are_the_request_names() {
         let step = Trajectory::Step {
             to_mm: 1.0,
@@ -1773,6 +1808,10 @@ mod tests {
             (
                 Request::Reset { finger: None },
                 Command::Reset { finger: None },
+            ),
+            (
+                Request::Home { finger: Some(2) },
+                Command::Home { finger: Some(2) },
             ),
         ];
         for (request, command) in pairs {
@@ -1939,6 +1978,7 @@ mod tests {
             r#"{"cmd":"trajectory","finger":0,"trajectory":{"kind":"step","to_mm":10}}"#,
             r#"{"cmd":"estop"}"#,
             r#"{"cmd":"reset"}"#,
+            r#"{"cmd":"home"}"#,
             r#"{"cmd":"reload"}"#,
             r#"{"cmd":"stats"}"#,
             r#"{"cmd":"record","seconds":1}"#,
@@ -1952,7 +1992,7 @@ mod tests {
             for stray in ["finger_typo", "path", "finger"] {
                 // `finger` is a real field of move, trajectory and reset.
                 if stray == "finger"
-                    && ["move", "trajectory", "reset", "excite"].contains(&req.name())
+                    && ["move", "trajectory", "reset", "home", "excite"].contains(&req.name())
                 {
                     continue;
                 }
@@ -1967,7 +2007,7 @@ mod tests {
         }
         assert_eq!(
             seen.len(),
-            12,
+            13,
             "a command is missing from this test: {seen:?}"
         );
         // Inside the trajectory too.

@@ -110,12 +110,13 @@ schema! {
 }
 
 /// A finger state as the `state` column's number: 0 idle, 1 tracking, 2 fault, 3 open loop
-/// (an `excite` program, docs/api.md).
+/// (an `excite` program, docs/api.md), 4 homing.
 pub fn state_code(s: FingerState) -> f64 {
     match s {
         FingerState::Idle => 0.0,
         FingerState::Tracking => 1.0,
         FingerState::Fault(_) => 2.0,
+        FingerState::Homing => 3.0,
         FingerState::OpenLoop => 3.0,
     }
 }

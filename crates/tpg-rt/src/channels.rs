@@ -31,6 +31,7 @@ use crate::seqlock::SeqLock;
 use crate::stats::{RtCounters, RtStats};
 use tpg_control::excite::{ProgramEnd, ValveProgram};
 use tpg_control::finger::{FaultReason, FingerState, StopAction};
+use tpg_control::homing::{HomingEvent, HomingPhase, HomingStatus};
 use tpg_control::{Controller, Reference};
 use tpg_link::LinkCounters;
 use tpg_protocol::{DacCode, FingerId, McuFaults, FINGERS};
@@ -93,8 +94,15 @@ pub enum EngineCommand {
         /// One reference per finger.
         references: [Option<Reference>; FINGERS],
     },
-    /// Hold where the finger is now.
+    /// Hold where the finger is now (aborts a homing under way).
     Hold {
+        /// Addressed fingers.
+        target: Target,
+    },
+    /// Home the addressed fingers (`tpg_control::homing`): seek the retracted end stop, set the
+    /// encoder zero there, back off and hold. Faulted fingers are skipped (all faulted: refused);
+    /// refused while the e-stop is latched or link-up runs.
+    Home {
         /// Addressed fingers.
         target: Target,
     },
@@ -175,6 +183,7 @@ impl EngineCommand {
             EngineCommand::SetReference { .. } => "set_reference",
             EngineCommand::SetReferences { .. } => "set_references",
             EngineCommand::Hold { .. } => "hold",
+            EngineCommand::Home { .. } => "home",
             EngineCommand::Excite { .. } => "excite",
             EngineCommand::Retune { .. } => "retune",
             EngineCommand::EStop => "estop",
@@ -250,6 +259,24 @@ pub enum RejectReason {
     NoFeedback,
     /// The finger is outside the open-loop program's window (soft limits minus its margin).
     OutsideWindow,
+    /// A position command to a finger with `homing.required` that is not homed: home it first.
+    NotHomed,
+    /// A position command to a finger that is homing: wait for it to finish (a `Hold` or an
+    /// e-stop aborts it).
+    Homing,
+    /// Homing asked for while link-up runs (the valves are not enabled yet).
+    LinkingUp,
+}
+
+/// Why the engine forgot that the fingers were homed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HomeLostReason {
+    /// The MCU's uptime went back (or it reported a watchdog reset): it rebooted and its encoder
+    /// counts restarted.
+    McuRebooted,
+    /// The link went away (the MCU behind it may have been power-cycled; the engine cannot tell).
+    LinkLost,
 }
 
 /// A link problem, as a `Copy` value.
@@ -329,6 +356,23 @@ pub enum EngineEvent {
         from: FingerState,
         /// After.
         to: FingerState,
+    },
+    /// A finger's homing started, found its stop and set the zero, finished, or failed.
+    Homing {
+        /// Whose.
+        #[serde(serialize_with = "ser_finger")]
+        finger: FingerId,
+        /// Cycle.
+        cycle: u64,
+        /// What happened.
+        event: HomingEvent,
+    },
+    /// Every finger is not homed any more.
+    HomeLost {
+        /// Cycle.
+        cycle: u64,
+        /// Why.
+        reason: HomeLostReason,
     },
     /// A finger's open-loop program ended (the `excite` request `id`): completed, a guard
     /// tripped, a fault, or another command superseded it.
@@ -530,6 +574,10 @@ pub struct FingerStatus {
     pub bound_exits: u32,
     /// The controller's envelope re-openings so far.
     pub bound_reopens: u32,
+    /// Not homed, homing (phase) or homed.
+    pub homing: HomingStatus,
+    /// `homing.required`: position commands are refused until homed.
+    pub homing_required: bool,
     /// The last `excite` request started on this finger (0: none yet).
     pub program_id: RequestId,
     /// The segment of that program playing (or last played).
@@ -591,7 +639,7 @@ impl EngineStatus {
 }
 
 /// Words per [`FingerStatus`] in the sequence lock.
-const FINGER_WORDS: usize = 15;
+const FINGER_WORDS: usize = 16;
 /// Words of [`LinkCounters`].
 const LINK_WORDS: usize = 16;
 /// Words of the whole [`EngineStatus`].
@@ -679,6 +727,7 @@ impl EngineStatus {
             w.u64(f.feedback_age_cycles);
             w.u64(u64::from(f.bound_exits));
             w.u64(u64::from(f.bound_reopens));
+            w.u64(encode_homing(f.homing) | u64::from(f.homing_required) << 8);
             w.u64(f.program_id);
             w.u64(encode_program_end(f.program_end) | u64::from(f.program_segment) << 32);
         }
@@ -748,6 +797,8 @@ impl EngineStatus {
             feedback_age_cycles: r.u64(),
             bound_exits: r.u64() as u32,
             bound_reopens: r.u64() as u32,
+            homing: decode_homing(r.peek()),
+            homing_required: (r.u64() >> 8) & 1 != 0,
             program_id: r.u64(),
             program_end: decode_program_end(r.peek()),
             program_segment: (r.u64() >> 32) as u32,
@@ -1114,13 +1165,34 @@ impl RtEnd {
     }
 }
 
-/// [`FingerState`] as one word: 0 Idle, 1 Tracking, 2 + reason code × 256 + sensor bits ×
-/// 65 536 for a fault.
+/// [`HomingStatus`] as a byte: 0 not homed, 1 seeking, 2 backing off, 3 homed.
+fn encode_homing(h: HomingStatus) -> u64 {
+    match h {
+        HomingStatus::NotHomed => 0,
+        HomingStatus::Homing(HomingPhase::Seek) => 1,
+        HomingStatus::Homing(HomingPhase::Backoff) => 2,
+        HomingStatus::Homed => 3,
+    }
+}
+
+/// Inverse of [`encode_homing`] (low byte); an unknown code reads as not homed.
+fn decode_homing(w: u64) -> HomingStatus {
+    match w & 0xFF {
+        1 => HomingStatus::Homing(HomingPhase::Seek),
+        2 => HomingStatus::Homing(HomingPhase::Backoff),
+        3 => HomingStatus::Homed,
+        _ => HomingStatus::NotHomed,
+    }
+}
+
+/// [`FingerState`] as one word: 0 Idle, 1 Tracking, 3 Homing, 2 + reason code × 256 + sensor
+/// bits × 65 536 for a fault.
 fn encode_state(s: FingerState) -> u64 {
     match s {
         FingerState::Idle => 0,
         FingerState::Tracking => 1,
         FingerState::OpenLoop => 3,
+        FingerState::Homing => 4,
         FingerState::Fault(r) => {
             let (code, bits) = match r {
                 FaultReason::StaleFeedback => (0, 0),
@@ -1137,6 +1209,9 @@ fn encode_state(s: FingerState) -> u64 {
                 FaultReason::Oscillation => (11, 0),
                 FaultReason::ValveSafe => (12, 0),
                 FaultReason::ValveSupply => (13, 0),
+                FaultReason::HomingTimeout => (14, 0),
+                FaultReason::HomingNoPressureRise => (15, 0),
+                FaultReason::HomingWrongDirection => (16, 0),
             };
             2 | code << 8 | u64::from(bits) << 16
         }
@@ -1149,6 +1224,7 @@ fn decode_state(w: u64) -> FingerState {
         0 => FingerState::Idle,
         1 => FingerState::Tracking,
         3 => FingerState::OpenLoop,
+        4 => FingerState::Homing,
         _ => FingerState::Fault(match (w >> 8) & 0xFF {
             0 => FaultReason::StaleFeedback,
             1 => FaultReason::SoftLimit,
@@ -1163,6 +1239,9 @@ fn decode_state(w: u64) -> FingerState {
             11 => FaultReason::Oscillation,
             12 => FaultReason::ValveSafe,
             13 => FaultReason::ValveSupply,
+            14 => FaultReason::HomingTimeout,
+            15 => FaultReason::HomingNoPressureRise,
+            16 => FaultReason::HomingWrongDirection,
             _ => FaultReason::LinkFault,
         }),
     }
@@ -1253,6 +1332,12 @@ mod tests {
             fs.retune_cycle = k + 3;
             fs.feedback_age_cycles = i as u64;
             fs.stop = [None, Some(StopAction::Hold), Some(StopAction::SafeOutput)][i];
+            fs.homing = [
+                HomingStatus::Homed,
+                HomingStatus::Homing(HomingPhase::Backoff),
+                HomingStatus::Homing(HomingPhase::Seek),
+            ][i];
+            fs.homing_required = i != 1;
             fs.program_id = k + 11;
             fs.program_segment = i as u32 * 7;
             fs.program_end = [
@@ -1293,6 +1378,7 @@ mod tests {
             FingerState::Idle,
             FingerState::Tracking,
             FingerState::OpenLoop,
+            FingerState::Homing,
         ];
         states.extend(reasons.map(FingerState::Fault));
         for s in states {
