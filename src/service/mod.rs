@@ -22,3 +22,5 @@ pub mod reload;
 pub mod reload_worker;
 /// sd_notify READY / WATCHDOG / STATUS / STOPPING and the RT-heartbeat watchdog gate.
 pub mod systemd;
+/// The telemetry channels (topics, JSON messages, derived JSON Schemas) of the live view and MCAP.
+pub mod telemetry;
