@@ -135,7 +135,8 @@ fn sixteen_concurrent_recordings_keep_the_daemons_memory_bounded() {
     let before = status_kb(pid, "VmRSS");
     let clients: Vec<_> = (0..16)
         .map(|_| {
-            let rec = Daemon::record_only(&d.socket);
+            // The default format, MCAP: its zstd chunks are what a recording holds now.
+            let rec = Daemon::record_as(&d.socket, "mcap");
             std::thread::spawn(move || rec(SECONDS))
         })
         .collect();
@@ -145,15 +146,13 @@ fn sixteen_concurrent_recordings_keep_the_daemons_memory_bounded() {
         std::thread::sleep(Duration::from_millis(50));
     }
     for c in clients {
-        let (csv, done) = c.join().unwrap();
+        let (bytes, done) = c.join().unwrap();
         assert_eq!(done["reply"], "record", "{done}");
         let rows = done["rows"].as_u64().unwrap();
         // 4 s at 1 kHz × 3 fingers, less what a loaded machine loses (marked, counted).
         assert!(rows > 3 * 2000, "{done}");
-        assert_eq!(
-            csv.lines().filter(|l| !l.starts_with('#')).count() as u64,
-            rows + 1
-        );
+        let rec = recorder::read_bytes(&bytes, Path::new("client")).unwrap();
+        assert_eq!(rec.rows.len() as u64, rows);
     }
     let growth_mb = peak.saturating_sub(before) / 1024;
     eprintln!(

@@ -116,12 +116,13 @@ impl Backend for Scripted {
     async fn record(
         &self,
         seconds: f64,
-        data: tokio::sync::mpsc::Sender<String>,
+        format: tpgd::service::recorder::RecordFormat,
+        data: tokio::sync::mpsc::Sender<Vec<u8>>,
     ) -> Result<RecordSummary, ApiError> {
-        use tpgd::control::record::SampleRecord;
-        use tpgd::service::recorder::{RecordEnd, RecordFormat, RecordMeta};
-        let mut enc = RecordFormat::Csv.encoder();
-        let mut text = String::new();
+        use tpgd::rt::channels::CycleSample;
+        use tpgd::service::recorder::{RecordEnd, RecordMeta};
+        let mut enc = format.encoder().unwrap();
+        let mut out = Vec::new();
         enc.header(
             &RecordMeta {
                 started_unix_s: 0.0,
@@ -129,31 +130,34 @@ impl Backend for Scripted {
                 period_us: 10_000,
                 sample_decimation: 1,
             },
-            &mut text,
-        );
+            &mut out,
+        )
+        .unwrap();
         let n = (seconds * 100.0) as u64;
-        // Pieces of ten rows, as the daemon sends them every flush.
+        // Pieces of ten samples, as the daemon sends them every flush.
         for k in 0..n {
-            let mut r = SampleRecord::UNKNOWN;
-            r.cycle = k as f64;
-            r.t_s = k as f64 * 0.01;
-            r.finger = 0.0;
-            r.position_mm = 1.0;
-            enc.row(&r, &mut text);
+            let mut s = CycleSample {
+                cycle: k,
+                t_s: k as f64 * 0.01,
+                ..CycleSample::default()
+            };
+            s.fingers[0].position_mm = 1.0;
+            enc.sample(&s, 0, &mut out).unwrap();
             if k % 10 == 9 {
-                let _ = data.send(std::mem::take(&mut text)).await;
+                enc.flush(&mut out).unwrap();
+                let _ = data.send(std::mem::take(&mut out)).await;
             }
         }
         let end = RecordEnd {
-            rows: n,
+            rows: 3 * n,
             lost_samples: 0,
             skipped_periods: 0,
             stopped: None,
         };
-        enc.trailer(&end, &mut text);
-        let _ = data.send(text).await;
+        enc.trailer(&end, &mut out).unwrap();
+        let _ = data.send(out).await;
         Ok(RecordSummary {
-            rows: n,
+            rows: 3 * n,
             lost_samples: 0,
             skipped_periods: 0,
             file: None,
@@ -347,28 +351,62 @@ fn every_subcommand_reaches_the_server_and_prints_its_reply() {
         serde_json::from_str::<serde_json::Value>(&out).unwrap()["wake_latency_bins"].is_array()
     );
 
-    let csv = s._dir.path().join("run.csv");
-    let png = s._dir.path().join("run.png");
-    let (rc, out, err) = tpgctl(
-        &s.socket,
-        &["record", "--seconds", "0.5", "--out", csv.to_str().unwrap()],
-    );
-    assert_eq!(rc, 0, "{err}");
-    assert!(out.contains("recorded 50 rows"), "{out}");
-    let rec = recorder::read_file(&csv).unwrap();
-    assert_eq!(rec.rows.len(), 50);
-    assert_eq!(rec.columns, recorder::columns());
+    // Each format: chosen by --format, else by the --out extension, else MCAP; plot reads
+    // either.
+    let cases: [(&str, &[&str], recorder::RecordFormat); 4] = [
+        ("run.csv", &[], recorder::RecordFormat::Csv),
+        ("run.mcap", &[], recorder::RecordFormat::Mcap),
+        ("run", &[], recorder::RecordFormat::Mcap),
+        ("run2", &["--format", "csv"], recorder::RecordFormat::Csv),
+    ];
+    for (name, extra, format) in cases {
+        let file = s._dir.path().join(name);
+        let png = s._dir.path().join(format!("{name}.png"));
+        let mut args = vec![
+            "record",
+            "--seconds",
+            "0.5",
+            "--out",
+            file.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let (rc, out, err) = tpgctl(&s.socket, &args);
+        assert_eq!(rc, 0, "{name}: {err}");
+        assert!(out.contains("recorded 150 rows"), "{name}: {out}");
+        let bytes = std::fs::read(&file).unwrap();
+        assert_eq!(recorder::detect_format(&bytes), format, "{name}");
+        let rec = recorder::read_file(&file).unwrap();
+        assert_eq!(rec.rows.len(), 150, "{name}");
+        assert_eq!(rec.columns, recorder::columns());
+        let (rc, _, err) = tpgctl(
+            &s.socket,
+            &[
+                "plot",
+                file.to_str().unwrap(),
+                "--out",
+                png.to_str().unwrap(),
+            ],
+        );
+        assert_eq!(rc, 0, "{name}: {err}");
+        assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    }
     let (rc, _, err) = tpgctl(
         &s.socket,
         &[
-            "plot",
-            csv.to_str().unwrap(),
+            "record",
+            "--seconds",
+            "0.5",
             "--out",
-            png.to_str().unwrap(),
+            "x",
+            "--format",
+            "bag",
         ],
     );
-    assert_eq!(rc, 0, "{err}");
-    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("'bag'") && err.contains("mcap") && err.contains("csv"),
+        "{err}"
+    );
 }
 
 /// Issue 11 item 8: `record --out` and `plot --out` never write through a symlink (a link

@@ -14,6 +14,21 @@ if [ "${#need[@]}" -gt 0 ]; then
 fi
 rustup component list --installed 2>/dev/null | grep -q clippy || rustup component add clippy rustfmt
 
+# --- Python test packages (tools/python-requirements.txt) -------------------------------------------
+# A venv in ~/.cache/tpgd-py with the pinned packages the tests use as independent readers (the
+# `mcap` package for tests/record_mcap_python.rs); the tests look there (or at $TPGD_PYTHON).
+py_venv="$HOME/.cache/tpgd-py"
+if ! "$py_venv/bin/python3" -c 'import sys' 2>/dev/null; then
+  python3 -m venv "$py_venv" 2>/dev/null || {
+    SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq python3-venv
+    python3 -m venv "$py_venv"
+  }
+fi
+"$py_venv/bin/pip" install -q --disable-pip-version-check -r "$(dirname "${BASH_SOURCE[0]}")/python-requirements.txt"
+# --- end Python test packages -------------------------------------------------------------------------
+
 # --- vcan VM (owner: tools/vcan-vm.sh) -------------------------------------------------------------
 # The CAN tests run inside a qemu VM (this kernel has no CAN): install qemu, busybox-static, cpio,
 # kmod, xz-utils and can-utils, fetch Debian's 6.1 kernel once into ~/.cache/tpgd-vcan-vm and build

@@ -23,6 +23,8 @@ echo "== cargo bench --no-run"
 cargo bench --no-run
 disk
 echo "== cargo test"
+# tools/setup.sh installed the Python packages: a test that needs one fails rather than skips.
+export TPGD_REQUIRE_PYTHON_MCAP=1
 cargo test --all-targets
 echo "== cargo test --doc"
 cargo test --doc

@@ -56,6 +56,24 @@ struct JsonFlag {
     json: bool,
 }
 
+/// `record --format`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum FormatArg {
+    /// MCAP: the telemetry channels, readable by Foxglove and the `mcap` tools.
+    Mcap,
+    /// CSV in the sample schema.
+    Csv,
+}
+
+impl From<FormatArg> for recorder::RecordFormat {
+    fn from(f: FormatArg) -> Self {
+        match f {
+            FormatArg::Mcap => recorder::RecordFormat::Mcap,
+            FormatArg::Csv => recorder::RecordFormat::Csv,
+        }
+    }
+}
+
 #[derive(Subcommand, Debug)]
 enum Cmd {
     /// Per finger: state, position, reference, error, bound, valve output, pressures, fault;
@@ -119,21 +137,25 @@ enum Cmd {
         #[command(flatten)]
         json: JsonFlag,
     },
-    /// Record per-cycle samples to a CSV file.
+    /// Record per-cycle samples to an MCAP (default) or CSV file.
     Record {
         /// Duration, s.
         #[arg(long)]
         seconds: f64,
-        /// The CSV file to write (never through a symlink; written beside it, then renamed).
+        /// The file to write (never through a symlink; written beside it, then renamed).
         #[arg(long)]
         out: PathBuf,
+        /// File format (docs/recording.md). Default: as the --out extension says (.csv, .mcap),
+        /// else mcap.
+        #[arg(long, value_enum)]
+        format: Option<FormatArg>,
         /// Replace an existing --out file.
         #[arg(long)]
         force: bool,
     },
-    /// Plot a recorded CSV (position vs reference with the bound, valve output, pressures).
+    /// Plot a recording (position vs reference with the bound, valve output, pressures).
     Plot {
-        /// The CSV written by `tpgctl record`.
+        /// The MCAP or CSV file written by `tpgctl record` (told apart by its first bytes).
         file: PathBuf,
         /// The PNG to write (never through a symlink; written beside it, then renamed).
         #[arg(long)]
@@ -311,7 +333,21 @@ fn run(cli: Cli) -> Result<(), Failure> {
         }
         Cmd::Reload(j) => (Request::Reload {}, j.json),
         Cmd::Stats { json, .. } => (Request::Stats {}, json.json),
-        Cmd::Record { seconds, .. } => (Request::Record { seconds: *seconds }, false),
+        Cmd::Record {
+            seconds,
+            out,
+            format,
+            ..
+        } => (
+            Request::Record {
+                seconds: *seconds,
+                format: format.map_or_else(
+                    || recorder::RecordFormat::from_extension(out).unwrap_or_default(),
+                    Into::into,
+                ),
+            },
+            false,
+        ),
         Cmd::Plot { .. } => unreachable!("handled above"),
     };
     // Before recording for seconds: refuse an --out that must not be written (a symlink, an
@@ -552,8 +588,8 @@ fn print_stats(s: &api::StatsReport) {
     );
 }
 
-/// `record`: the daemon's pieces go into `file` as they arrive (each is whole lines, written
-/// at once), so memory stays bounded and a recording cut short (the daemon stopped or was
+/// `record`: the daemon's pieces go into `file` as they arrive (each is whole CSV lines or
+/// MCAP chunks, written at once), so memory stays bounded and a recording cut short (the daemon stopped or was
 /// killed) is kept up to its last piece and put in place at `out`, with a non-zero exit.
 async fn record(
     socket: &Path,
@@ -564,7 +600,7 @@ async fn record(
     use std::io::Write as _;
     let mut bytes = 0u64;
     let reply = api::call_streaming(socket, request, |piece| {
-        file.write_all(piece.as_bytes())?;
+        file.write_all(piece)?;
         bytes += piece.len() as u64;
         Ok(())
     })
@@ -590,7 +626,7 @@ async fn record(
                 if sum.lost_samples + sum.skipped_periods > 0 {
                     format!(
                         " ({} samples lost, {} periods skipped by the RT loop: marked in the \
-                         lost_samples and skipped_periods columns)",
+                         lost_samples and skipped_periods fields)",
                         sum.lost_samples, sum.skipped_periods
                     )
                 } else {

@@ -27,6 +27,7 @@ use tokio::net::{UnixListener, UnixStream};
 use tokio::sync::{mpsc, watch, Semaphore};
 
 use crate::finger::FingerState;
+use crate::service::recorder::RecordFormat;
 
 /// Number of fingers a request may address (indices 0, 1, 2).
 pub const FINGERS: usize = 3;
@@ -91,6 +92,9 @@ pub enum Request {
     Record {
         /// Duration, s, in (0, [`MAX_RECORD_S`]].
         seconds: f64,
+        /// File format: `"mcap"` (absent: the default) or `"csv"`.
+        #[serde(default)]
+        format: RecordFormat,
     },
     /// Test hook: stall the RT loop for `ms` milliseconds. Refused unless the daemon runs with
     /// `TPGD_TEST_HOOKS=1` in its environment (docs/api.md "Test hooks").
@@ -142,7 +146,7 @@ impl Request {
                 trajectory.validate()
             }
             Request::Reset { finger: Some(f) } => finger_ok(*f),
-            Request::Record { seconds } => {
+            Request::Record { seconds, .. } => {
                 if seconds.is_finite() && *seconds > 0.0 && *seconds <= MAX_RECORD_S {
                     Ok(())
                 } else {
@@ -842,13 +846,64 @@ pub struct FingerBoundCounts {
     pub bound_reopens: u32,
 }
 
-/// The next lines of a running recording's file, exactly as the daemon writes them to
-/// `telemetry.record_dir` (the CSV of docs/recording.md, whole lines; the first piece starts
-/// with the header).
+/// The next piece of a running recording's file, exactly as the daemon writes it to
+/// `telemetry.record_dir` (docs/recording.md: whole CSV lines, or whole MCAP chunks; the first
+/// piece starts with the header).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RecordData {
-    /// The text.
+    /// The bytes: CSV text as it is, MCAP in base64 (`encoding`).
     pub data: String,
+    /// How `data` is encoded: absent for text, `"base64"` (standard alphabet, padded) for a
+    /// binary format.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoding: Option<DataEncoding>,
+}
+
+/// [`RecordData::encoding`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DataEncoding {
+    /// Base64, standard alphabet with padding (RFC 4648 §4).
+    Base64,
+}
+
+impl RecordData {
+    /// A piece of a file in `format`.
+    pub fn new(bytes: Vec<u8>, format: RecordFormat) -> Self {
+        use base64::Engine as _;
+        if format.is_text() {
+            match String::from_utf8(bytes) {
+                Ok(data) => {
+                    return RecordData {
+                        data,
+                        encoding: None,
+                    }
+                }
+                // Not reached (CSV is ASCII); sent intact rather than mangled.
+                Err(e) => {
+                    return RecordData {
+                        data: base64::engine::general_purpose::STANDARD.encode(e.as_bytes()),
+                        encoding: Some(DataEncoding::Base64),
+                    }
+                }
+            }
+        }
+        RecordData {
+            data: base64::engine::general_purpose::STANDARD.encode(&bytes),
+            encoding: Some(DataEncoding::Base64),
+        }
+    }
+
+    /// The piece's bytes.
+    pub fn bytes(&self) -> Result<Vec<u8>, base64::DecodeError> {
+        use base64::Engine as _;
+        match self.encoding {
+            None => Ok(self.data.as_bytes().to_vec()),
+            Some(DataEncoding::Base64) => {
+                base64::engine::general_purpose::STANDARD.decode(&self.data)
+            }
+        }
+    }
 }
 
 /// Answer to `record`: how the recording went (its rows came before, as `record_data`).
@@ -887,12 +942,13 @@ pub trait Backend: Send + Sync + 'static {
     fn reload(&self) -> impl Future<Output = Result<ReloadReport, ApiError>> + Send;
     /// RT statistics.
     fn stats(&self) -> impl Future<Output = Result<StatsReport, ApiError>> + Send;
-    /// Record `seconds` of samples, sending the file's text to `data` as it is written (a
-    /// closed `data`: the client left; the daemon's copy, if any, goes on).
+    /// Record `seconds` of samples in `format`, sending the file's bytes to `data` as they are
+    /// written (a closed `data`: the client left; the daemon's copy, if any, goes on).
     fn record(
         &self,
         seconds: f64,
-        data: mpsc::Sender<String>,
+        format: RecordFormat,
+        data: mpsc::Sender<Vec<u8>>,
     ) -> impl Future<Output = Result<RecordSummary, ApiError>> + Send;
     /// Test hook; the default refuses.
     fn debug_stall(&self, _ms: u64) -> impl Future<Output = Result<Ack, ApiError>> + Send {
@@ -961,10 +1017,10 @@ pub async fn handle_request<B: Backend>(backend: &B, req: Request) -> Reply {
         Request::Stats {} => backend.stats().await.map(Reply::Stats),
         // No connection to stream to (see `client` for the streaming path): the data is dropped,
         // the daemon's copy is written.
-        Request::Record { seconds } => {
+        Request::Record { seconds, format } => {
             let (tx, mut rx) = mpsc::channel(RECORD_DATA_QUEUE);
             let drain = async { while rx.recv().await.is_some() {} };
-            let (r, ()) = tokio::join!(backend.record(seconds, tx), drain);
+            let (r, ()) = tokio::join!(backend.record(seconds, format, tx), drain);
             r.map(Reply::Record)
         }
         Request::DebugStall { ms } => backend.debug_stall(ms).await.map(Reply::Ack),
@@ -1294,8 +1350,8 @@ async fn client<B: Backend>(
         let written = match item {
             Item::Line { at, line } => {
                 let reply = match line.and_then(|text| admit(&text, at, opts)) {
-                    Ok(Request::Record { seconds }) => {
-                        record(backend, seconds, &mut wr, opts).await
+                    Ok(Request::Record { seconds, format }) => {
+                        record(backend, seconds, format, &mut wr, opts).await
                     }
                     Ok(req) => Ok(handle_request(backend, req).await),
                     Err(e) => Ok(Reply::Error(e)),
@@ -1342,14 +1398,15 @@ async fn client<B: Backend>(
 async fn record<B: Backend, W: tokio::io::AsyncWrite + Unpin>(
     backend: &B,
     seconds: f64,
+    format: RecordFormat,
     wr: &mut W,
     opts: ServeOptions,
 ) -> std::io::Result<Reply> {
     let (tx, mut rx) = mpsc::channel(RECORD_DATA_QUEUE);
-    let rec = backend.record(seconds, tx);
+    let rec = backend.record(seconds, format, tx);
     tokio::pin!(rec);
     let mut written = Ok(());
-    let data = |data| Reply::RecordData(RecordData { data });
+    let data = |bytes| Reply::RecordData(RecordData::new(bytes, format));
     let result = loop {
         tokio::select! {
             r = &mut rec => break r,
@@ -1588,12 +1645,12 @@ pub async fn call(path: &Path, request: &Request) -> Result<Reply, ClientError> 
 }
 
 /// Client side of a streamed reply (`record`): sends `request` and hands each `record_data`
-/// piece to `data` as it arrives, then returns the final reply. A connection that ends before
+/// piece's bytes (base64 decoded) to `data` as it arrives, then returns the final reply. A connection that ends before
 /// the final reply is [`ClientError::Closed`], after the pieces that came.
 pub async fn call_streaming(
     path: &Path,
     request: &Request,
-    mut data: impl FnMut(&str) -> std::io::Result<()>,
+    mut data: impl FnMut(&[u8]) -> std::io::Result<()>,
 ) -> Result<Reply, ClientError> {
     // The write half stays open until the reply is read: a closed one ends the request.
     let (mut rd, _wr) = send_request(path, request).await?;
@@ -1605,7 +1662,10 @@ pub async fn call_streaming(
             return Err(ClientError::Closed);
         }
         match serde_json::from_str(&text).map_err(ClientError::Decode)? {
-            Reply::RecordData(d) => data(&d.data).map_err(ClientError::Output)?,
+            Reply::RecordData(d) => {
+                let bytes = d.bytes().map_err(ClientError::Piece)?;
+                data(&bytes).map_err(ClientError::Output)?
+            }
             reply => return Ok(reply),
         }
     }
@@ -1638,6 +1698,9 @@ pub enum ClientError {
     /// The reply is not what this tpgctl understands (version mismatch?).
     #[error("tpgd sent a reply this tpgctl does not understand: {0}")]
     Decode(#[source] serde_json::Error),
+    /// A `record_data` piece marked base64 is not.
+    #[error("tpgd sent a record_data piece whose data is not base64: {0}")]
+    Piece(#[source] base64::DecodeError),
 }
 
 /// `None` for NaN/∞ so the JSON carries `null` instead of failing to round-trip.

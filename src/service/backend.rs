@@ -273,15 +273,15 @@ impl Backend for DaemonBackend {
     async fn record(
         &self,
         seconds: f64,
-        data: mpsc::Sender<String>,
+        format: crate::service::recorder::RecordFormat,
+        data: mpsc::Sender<Vec<u8>>,
     ) -> Result<RecordSummary, ApiError> {
-        use crate::service::recorder::{RecordFormat, RecordMeta};
+        use crate::service::recorder::RecordMeta;
         let _slot = self.record_slots.take()?;
         let cfg = self.h.config_snapshot();
         let now = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .unwrap_or_default();
-        let format = RecordFormat::Csv;
         let dir = &cfg.telemetry.record_dir;
         let file = if dir.as_os_str().is_empty() {
             None
@@ -295,6 +295,7 @@ impl Backend for DaemonBackend {
             sample_decimation: cfg.telemetry.sample_decimation,
         };
         let rx = self.h.subscribe_samples();
+        let h = self.h.clone();
         let r = recording::stream(
             rx,
             Duration::from_secs_f64(seconds),
@@ -302,10 +303,12 @@ impl Backend for DaemonBackend {
             format,
             file,
             Some(data),
+            move || Some(h.status()),
         )
         .await;
         match &r {
             Ok(s) => tracing::info!(
+                format = format.name(),
                 rows = s.rows,
                 lost_samples = s.lost_samples,
                 skipped_periods = s.skipped_periods,

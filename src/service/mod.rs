@@ -12,7 +12,7 @@ pub mod handles;
 pub mod metrics;
 /// Output files written without following links or clobbering (`tpgctl record`/`plot --out`).
 pub mod outfile;
-/// Recorded runs as CSV: the rows, the streaming encoder (`RecordFormat`), reading and plotting.
+/// Recorded runs as MCAP or CSV: the streaming encoders (`RecordFormat`), the one reader, plotting.
 pub mod recorder;
 /// The `record` request: samples streamed to `telemetry.record_dir` and the client as they run.
 pub mod recording;

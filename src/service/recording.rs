@@ -23,9 +23,9 @@ use std::time::Duration;
 
 use tokio::sync::{broadcast, mpsc, OwnedSemaphorePermit, Semaphore};
 
-use super::api::{ApiError, ErrorKind, RecordSummary};
+use super::api::{ApiError, ErrorKind, RecordSummary, FINGERS};
 use super::recorder::{record_row, sample_records, RecordEnd, RecordFormat, RecordMeta};
-use crate::rt::channels::CycleSample;
+use crate::rt::channels::{CycleSample, EngineStatus};
 
 /// Recordings that may run at once; one more is answered `busy`.
 pub const MAX_RECORDINGS: usize = 16;
@@ -193,19 +193,25 @@ fn utc_stamp(unix_s: u64) -> String {
 
 /// Records the samples published during `duration` from `rx` (subscribed *before* the call, so
 /// nothing between the request and the first batch is lost): encodes them in `format`, writes
-/// the text to `file` and sends it to `client` every [`FLUSH_INTERVAL`] or [`FLUSH_BYTES`],
-/// whichever comes first, always whole rows. A client that left (`client` closed) is no longer
-/// sent anything; with no file either, the recording stops. A file that cannot be written (disk
-/// full) ends the recording with an error naming it; what was written stays readable.
+/// the bytes to `file` and sends them to `client` every [`FLUSH_INTERVAL`] or [`FLUSH_BYTES`],
+/// whichever comes first, always whole rows (CSV) or chunks (MCAP). At each flush `status`
+/// gives the engine's status for the formats that record it (MCAP's `/tpgd/rt` and
+/// `/tpgd/status`). A client that left (`client` closed) is no longer sent anything; with no
+/// file either, the recording stops. A file that cannot be written (disk full) ends the
+/// recording with an error naming it; what was written stays readable.
 pub async fn stream<W: RecordSink>(
     mut rx: broadcast::Receiver<Arc<Vec<CycleSample>>>,
     duration: Duration,
     meta: RecordMeta,
     format: RecordFormat,
     mut file: Option<RecordFile<W>>,
-    mut client: Option<mpsc::Sender<String>>,
+    mut client: Option<mpsc::Sender<Vec<u8>>>,
+    mut status: impl FnMut() -> Option<EngineStatus> + Send,
 ) -> Result<RecordSummary, ApiError> {
-    let mut enc = format.encoder();
+    let encode_error = |e: super::recorder::RecorderError| {
+        ApiError::new(ErrorKind::Unavailable, format!("record: {e}"))
+    };
+    let mut enc = format.encoder().map_err(encode_error)?;
     let mut gaps = Gaps::new(meta.sample_decimation);
     let mut end = RecordEnd {
         rows: 0,
@@ -213,8 +219,8 @@ pub async fn stream<W: RecordSink>(
         skipped_periods: 0,
         stopped: None,
     };
-    let mut text = String::with_capacity(FLUSH_BYTES + 4096);
-    enc.header(&meta, &mut text);
+    let mut out = Vec::with_capacity(FLUSH_BYTES + 4096);
+    enc.header(&meta, &mut out).map_err(encode_error)?;
     let deadline = tokio::time::Instant::now() + duration;
     let mut last_flush = tokio::time::Instant::now();
     let mut finished = false;
@@ -226,11 +232,8 @@ pub async fn stream<W: RecordSink>(
                     let lost = gaps.lost_before(s.cycle);
                     end.lost_samples += lost;
                     end.skipped_periods += s.missed_periods;
-                    for mut r in sample_records(s) {
-                        r.lost_samples = lost as f64;
-                        enc.row(&r, &mut text);
-                        end.rows += 1;
-                    }
+                    enc.sample(s, lost, &mut out).map_err(encode_error)?;
+                    end.rows += FINGERS as u64;
                 }
             }
             // Lost batches show as a gap in the cycle numbers of the next one.
@@ -240,17 +243,22 @@ pub async fn stream<W: RecordSink>(
                 finished = true;
             }
         }
-        if finished {
-            enc.trailer(&end, &mut text);
-        }
-        if finished || text.len() >= FLUSH_BYTES || last_flush.elapsed() >= FLUSH_INTERVAL {
+        if finished || out.len() >= FLUSH_BYTES || last_flush.elapsed() >= FLUSH_INTERVAL {
             last_flush = tokio::time::Instant::now();
-            let piece = std::mem::replace(&mut text, String::with_capacity(FLUSH_BYTES + 4096));
+            if let Some(s) = status() {
+                enc.status(&s, &mut out).map_err(encode_error)?;
+            }
+            if finished {
+                enc.trailer(&end, &mut out).map_err(encode_error)?;
+            } else {
+                enc.flush(&mut out).map_err(encode_error)?;
+            }
+            let piece = std::mem::replace(&mut out, Vec::with_capacity(FLUSH_BYTES + 4096));
             // A small write to the page cache: no need to leave the runtime thread for it.
             let written = match file.as_mut() {
                 Some(f) => f
                     .file
-                    .write_all(piece.as_bytes())
+                    .write_all(&piece)
                     .and_then(|()| if finished { f.file.sync() } else { Ok(()) })
                     .map_err(|e| (f.path.clone(), e)),
                 None => Ok(()),
@@ -389,7 +397,7 @@ mod tests {
             let _ = tx.send(Arc::new(vec![sample(99)]));
         });
         let disk = Disk::default();
-        let (ctx, mut crx) = mpsc::channel::<String>(64);
+        let (ctx, mut crx) = mpsc::channel::<Vec<u8>>(64);
         let file = RecordFile {
             path: PathBuf::from("/r/x.csv"),
             file: disk.clone(),
@@ -397,6 +405,7 @@ mod tests {
         let client = tokio::spawn(async move {
             let mut got = String::new();
             while let Some(piece) = crx.recv().await {
+                let piece = String::from_utf8(piece).unwrap();
                 assert!(piece.ends_with('\n'), "whole lines only: {piece:?}");
                 got.push_str(&piece);
             }
@@ -409,6 +418,7 @@ mod tests {
             RecordFormat::Csv,
             Some(file),
             Some(ctx),
+            || None,
         )
         .await
         .unwrap();
@@ -439,6 +449,74 @@ mod tests {
     }
 
     #[tokio::test(flavor = "current_thread")]
+    async fn an_mcap_stream_sends_the_file_in_whole_chunks_with_the_status_channels() {
+        let (tx, rx) = broadcast::channel(64);
+        let feeder = tokio::spawn(async move {
+            for c in 0..30u64 {
+                let _ = tx.send(Arc::new((c * 10..c * 10 + 10).map(sample).collect()));
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+        });
+        let disk = Disk::default();
+        let (ctx, mut crx) = mpsc::channel::<Vec<u8>>(64);
+        let client = tokio::spawn(async move {
+            let mut pieces = Vec::new();
+            while let Some(p) = crx.recv().await {
+                pieces.push(p);
+            }
+            pieces
+        });
+        let mut polls = 0u64;
+        let sum = stream(
+            rx,
+            Duration::from_millis(250),
+            meta(),
+            RecordFormat::Mcap,
+            Some(RecordFile {
+                path: PathBuf::from("/r/z.mcap"),
+                file: disk.clone(),
+            }),
+            Some(ctx),
+            || {
+                polls += 1;
+                Some(EngineStatus {
+                    cycles: polls,
+                    ..EngineStatus::default()
+                })
+            },
+        )
+        .await
+        .unwrap();
+        feeder.abort();
+        let pieces = client.await.unwrap();
+        let written = disk.data.lock().unwrap().clone();
+        assert_eq!(
+            pieces.concat(),
+            written,
+            "the client gets the daemon's file"
+        );
+        assert!(pieces.len() >= 2, "{} pieces", pieces.len());
+        // Every prefix of whole pieces is a readable file.
+        let mut upto = 0;
+        for p in &pieces[..pieces.len() - 1] {
+            upto += p.len();
+            assert!(crate::service::recorder::read_mcap(&written[..upto], Path::new("z")).is_ok());
+        }
+        let rec = crate::service::recorder::read_bytes(&written, Path::new("z.mcap")).unwrap();
+        assert_eq!(rec.rows.len() as u64, sum.rows);
+        assert!(sum.rows >= 3 * 100, "{sum:?}");
+        let summary = mcap::Summary::read(&written).unwrap().unwrap();
+        let stats = summary.stats.unwrap();
+        let id = |t: &str| summary.channels.values().find(|c| c.topic == t).unwrap().id;
+        assert_eq!(stats.channel_message_counts[&id("/tpgd/status")], polls);
+        assert_eq!(stats.channel_message_counts[&id("/tpgd/rt")], polls);
+        assert_eq!(
+            stats.channel_message_counts[&id("/tpgd/finger/2")],
+            sum.rows / 3
+        );
+    }
+
+    #[tokio::test(flavor = "current_thread")]
     async fn a_full_disk_ends_the_recording_with_an_error_and_keeps_what_was_written() {
         let (tx, rx) = broadcast::channel(64);
         let disk = Disk {
@@ -461,6 +539,7 @@ mod tests {
                 file: disk.clone(),
             }),
             None,
+            || None,
         )
         .await
         .unwrap_err();
@@ -501,6 +580,7 @@ mod tests {
                 file: disk.clone(),
             }),
             Some(ctx),
+            || None,
         )
         .await
         .unwrap();
@@ -516,6 +596,7 @@ mod tests {
             RecordFormat::Csv,
             None,
             Some(ctx),
+            || None,
         )
         .await
         .unwrap();

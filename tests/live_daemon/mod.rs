@@ -176,25 +176,42 @@ impl Daemon {
         }
     }
 
-    /// A blocking client for `record` on `socket`: the `record_data` pieces joined, and the
-    /// final reply.
+    /// A blocking client for `record` (CSV) on `socket`: the `record_data` pieces joined, and
+    /// the final reply.
     pub fn record_only(socket: &Path) -> impl Fn(f64) -> (String, Value) {
+        let record = Self::record_as(socket, "csv");
+        move |seconds: f64| {
+            let (bytes, done) = record(seconds);
+            (String::from_utf8(bytes).unwrap(), done)
+        }
+    }
+
+    /// A blocking client for `record` in `format` ("csv", "mcap") on `socket`: the
+    /// `record_data` pieces' bytes joined (base64 decoded where marked), and the final reply.
+    pub fn record_as(socket: &Path, format: &str) -> impl Fn(f64) -> (Vec<u8>, Value) {
         let socket = socket.to_path_buf();
+        let format = format.to_string();
         move |seconds: f64| {
             let s = UnixStream::connect(&socket).unwrap();
             s.set_read_timeout(Some(Duration::from_secs(90))).unwrap();
             let mut w = s.try_clone().unwrap();
-            w.write_all(format!("{{\"cmd\":\"record\",\"seconds\":{seconds}}}\n").as_bytes())
-                .unwrap();
+            w.write_all(
+                format!("{{\"cmd\":\"record\",\"seconds\":{seconds},\"format\":\"{format}\"}}\n")
+                    .as_bytes(),
+            )
+            .unwrap();
             let mut r = BufReader::new(s);
-            let mut text = String::new();
+            let mut bytes = Vec::new();
             loop {
                 let mut line = String::new();
                 assert!(r.read_line(&mut line).unwrap() > 0, "closed mid-record");
                 let v: Value = serde_json::from_str(&line).unwrap();
                 match v["reply"].as_str() {
-                    Some("record_data") => text.push_str(v["data"].as_str().unwrap()),
-                    _ => return (text, v),
+                    Some("record_data") => {
+                        let d: tpgd::service::api::RecordData = serde_json::from_value(v).unwrap();
+                        bytes.extend_from_slice(&d.bytes().unwrap());
+                    }
+                    _ => return (bytes, v),
                 }
             }
         }
