@@ -31,7 +31,8 @@ out = {"channels": {}, "error": None}
 with open(path, "rb") as f:
     reader = make_reader(f) if mode == "indexed" else NonSeekingReader(f)
     try:
-        for schema, channel, message in reader.iter_messages():
+        # In file order: a reader sorting by log time reads the whole file before the first.
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
             c = out["channels"].setdefault(channel.topic, {
                 "schema_name": schema.name if schema else None,
                 "schema_encoding": schema.encoding if schema else None,
