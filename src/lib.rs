@@ -4,6 +4,8 @@
 //! tokio service side and the daemon's start-up wiring, over the lower crates, which it
 //! re-exports under their layer names.
 
+/// Commissioning: sensor and valve checks (`tpgctl check`), and the wizard built on them.
+pub mod commission;
 /// The TOML configuration schema, its validation and the reload diff.
 pub mod config;
 /// Start-up and shutdown of the daemon: RT thread, service runtime, systemd, extension points.
@@ -11,6 +13,8 @@ pub mod daemon;
 /// `tpgd --demo`: the guided grip / release / step run, and a run's own record of samples and
 /// metrics (`--samples-csv`, `--metrics-json`).
 pub mod demo;
+/// `tpgctl identify`: the identification experiment through the running daemon (issue 12).
+pub mod identify;
 /// Where the log goes: natively to the journal under systemd, plain text elsewhere.
 pub mod logging;
 /// Non-real-time service side: API, reload, recorder, systemd notification.

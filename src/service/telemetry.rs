@@ -135,6 +135,8 @@ pub enum Mode {
     Tracking,
     /// A latched fault (the reason is in `fault`).
     Fault,
+    /// Playing an open-loop valve program (docs/api.md "Open-loop valve programs").
+    OpenLoop,
 }
 
 impl Mode {
@@ -144,15 +146,17 @@ impl Mode {
             FingerState::Idle => Mode::Idle,
             FingerState::Tracking => Mode::Tracking,
             FingerState::Fault(_) => Mode::Fault,
+            FingerState::OpenLoop => Mode::OpenLoop,
         }
     }
 
-    /// The `state` column's code (docs/recording.md): 0 idle, 1 tracking, 2 fault.
+    /// The `state` column's code (docs/recording.md): 0 idle, 1 tracking, 2 fault, 3 open loop.
     pub fn code(self) -> f64 {
         match self {
             Mode::Idle => 0.0,
             Mode::Tracking => 1.0,
             Mode::Fault => 2.0,
+            Mode::OpenLoop => 3.0,
         }
     }
 }
