@@ -127,7 +127,10 @@ fn a_recording_killed_mid_run_is_readable_on_both_sides_with_the_stall_marked() 
 /// full 16 × 60 s measurement.
 #[test]
 fn sixteen_concurrent_recordings_keep_the_daemons_memory_bounded() {
-    const GROWTH_BOUND_MB: u64 = 30;
+    // MCAP (the default) holds a zstd encoder per recording, about 2 MB at level 1 whatever the
+    // length (measured: 16 at once grew VmRSS by 31 MB at level 1, 66 MB at level 3; CSV fits
+    // in 30 MB). Growth with the length (the old code: ~100 MB here) still fails.
+    const GROWTH_BOUND_MB: u64 = 45;
     const SECONDS: f64 = 4.0;
     let d = Daemon::start(DEFAULT_CONFIG_TOML, &[]);
     let pid = d.child.id();

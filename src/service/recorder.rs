@@ -300,6 +300,9 @@ impl McapEncoder {
             .profile("")
             .library(concat!("tpgd ", env!("CARGO_PKG_VERSION")))
             .compression(Some(mcap::Compression::Zstd))
+            // zstd level 1: its encoder state is the per-recording memory that counts with 16
+            // recordings at once (docs/recording.md "Memory").
+            .compression_level(1)
             // No worker threads: a recording is a few hundred kB/s, and a 2-core box with an RT
             // CPU has none to spare.
             .compression_threads(0)
