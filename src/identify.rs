@@ -414,10 +414,12 @@ pub async fn run(
 /// The `record` request, streamed into `out`; committed when it ends well. Returns the rows.
 async fn record(socket: PathBuf, seconds: f64, mut out: OutputFile) -> Result<u64, IdentifyError> {
     use std::io::Write as _;
-    let reply = api::call_streaming(&socket, &Request::Record { seconds }, |piece| {
-        out.write_all(piece.as_bytes())
-    })
-    .await;
+    // The identification file is the sample schema's CSV (docs/operating.md "Identification").
+    let request = Request::Record {
+        seconds,
+        format: crate::service::recorder::RecordFormat::Csv,
+    };
+    let reply = api::call_streaming(&socket, &request, |piece| out.write_all(piece)).await;
     match reply {
         Ok(Reply::Record(sum)) => {
             out.commit()

@@ -56,7 +56,8 @@ impl Backend for Timed {
     async fn record(
         &self,
         _seconds: f64,
-        _data: tokio::sync::mpsc::Sender<String>,
+        _format: tpgd::service::recorder::RecordFormat,
+        _data: tokio::sync::mpsc::Sender<Vec<u8>>,
     ) -> Result<RecordSummary, ApiError> {
         Err(ApiError::new(ErrorKind::Unavailable, "not in this test"))
     }

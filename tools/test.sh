@@ -23,6 +23,8 @@ echo "== cargo bench --no-run"
 cargo bench --no-run
 disk
 echo "== cargo test"
+# tools/setup.sh installed the Python packages: a test that needs one fails rather than skips.
+export TPGD_REQUIRE_PYTHON_MCAP=1
 cargo test --all-targets
 # --- release-only tests ----------------------------------------------------------------------------
 # Tests too slow unoptimised skip themselves in debug builds (`cfg_attr(debug_assertions, ignore)`,

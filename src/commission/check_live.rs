@@ -139,9 +139,10 @@ impl LiveRig {
                     &socket,
                     &Request::Record {
                         seconds: max_s + RECORD_EXTRA_S,
+                        format: crate::service::recorder::RecordFormat::Csv,
                     },
                     |piece| {
-                        text.push_str(piece);
+                        text.push_str(&String::from_utf8_lossy(piece));
                         Ok(())
                     },
                 )

@@ -12,7 +12,7 @@ pub mod handles;
 pub mod metrics;
 /// Output files written without following links or clobbering (`tpgctl record`/`plot --out`).
 pub mod outfile;
-/// Recorded runs as CSV: the rows, the streaming encoder (`RecordFormat`), reading and plotting.
+/// Recorded runs as MCAP or CSV: the streaming encoders (`RecordFormat`), the one reader, plotting.
 pub mod recorder;
 /// The `record` request: samples streamed to `telemetry.record_dir` and the client as they run.
 pub mod recording;
@@ -22,3 +22,5 @@ pub mod reload;
 pub mod reload_worker;
 /// sd_notify READY / WATCHDOG / STATUS / STOPPING and the RT-heartbeat watchdog gate.
 pub mod systemd;
+/// The telemetry channels (topics, JSON messages, derived JSON Schemas) of the live view and MCAP.
+pub mod telemetry;

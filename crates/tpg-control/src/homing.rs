@@ -339,8 +339,9 @@ impl Homing {
     /// Updates the still window with `s`; true once it has lasted `still_ms`.
     fn still(&mut self, s: &HomingSample, watch_pressure: bool) -> bool {
         let moved = self.last_count != Some(s.encoder_count);
-        let drifted = watch_pressure
-            && !((s.pb_kpa - self.anchor_kpa).abs() <= self.params.pressure_hold_kpa);
+        // `within` is false when either pressure is NaN (no anchor yet): that counts as drift.
+        let within = (s.pb_kpa - self.anchor_kpa).abs() <= self.params.pressure_hold_kpa;
+        let drifted = watch_pressure && !within;
         if moved || drifted {
             self.still_since = self.ticks;
             self.last_count = Some(s.encoder_count);
