@@ -137,6 +137,8 @@ pub enum Mode {
     Fault,
     /// Playing an open-loop valve program (docs/api.md "Open-loop valve programs").
     OpenLoop,
+    /// Seeking the retracted end stop to set the encoder zero (docs/operating.md "Homing").
+    Homing,
 }
 
 impl Mode {
@@ -147,16 +149,18 @@ impl Mode {
             FingerState::Tracking => Mode::Tracking,
             FingerState::Fault(_) => Mode::Fault,
             FingerState::OpenLoop => Mode::OpenLoop,
+            FingerState::Homing => Mode::Homing,
         }
     }
 
-    /// The `state` column's code (docs/recording.md): 0 idle, 1 tracking, 2 fault, 3 open loop.
+    /// The `state` column's code (docs/recording.md): 0 idle, 1 tracking, 2 fault, 3 open loop, 4 homing.
     pub fn code(self) -> f64 {
         match self {
             Mode::Idle => 0.0,
             Mode::Tracking => 1.0,
             Mode::Fault => 2.0,
             Mode::OpenLoop => 3.0,
+            Mode::Homing => 4.0,
         }
     }
 }
