@@ -11,6 +11,7 @@
 //! | `[telemetry]` | [`TelemetryConfig`]                | queue sizes, decimation, drain period, records|
 //! | `[reload]`    | [`ReloadConfig`]                   | watch the file for changes                    |
 //! | `[metrics]`   | [`MetricsConfig`]                  | the optional Prometheus endpoint              |
+//! | `[live]`      | [`LiveConfig`]                     | the optional Foxglove live view (WebSocket)   |
 //! | `[gripper]`   | [`GripperConfig`]                  | grip / release positions                      |
 //! | `[motion]`    | [`MotionConfig`]                   | what a trajectory may ask of the cylinder     |
 //! | `[[finger]]`  | [`FingerConfig`] × 3               | calibration, controller, limits, safe output  |
@@ -88,6 +89,9 @@ pub struct Config {
     /// The optional Prometheus endpoint (off by default).
     #[serde(default)]
     pub metrics: MetricsConfig,
+    /// The optional Foxglove live view (off by default).
+    #[serde(default)]
+    pub live: LiveConfig,
     /// Grip and release positions.
     #[serde(default)]
     pub gripper: GripperConfig,
@@ -420,6 +424,78 @@ impl MetricsConfig {
             60_000,
             " ms",
         )
+    }
+}
+
+/// `[live]`: the optional Foxglove live view (`service::live`, docs/operating.md "Live view"):
+/// a WebSocket server speaking `foxglove.websocket.v1`. Every key needs a restart.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LiveConfig {
+    /// Serve the live view. Default false.
+    pub enabled: bool,
+    /// Address and TCP port, `IP:PORT`. Default `127.0.0.1:8765` (Foxglove's default
+    /// connection). Port 0 takes a free port (the log names it).
+    pub listen: String,
+    /// Allow a `listen` address other than loopback. Default false: a client can retune the
+    /// controllers (parameters), so exposing it is an explicit choice.
+    pub allow_remote: bool,
+    /// Publish every Nth sample of the sample queue on the finger channels, 1–1000. Default 1:
+    /// every cycle (1 kHz with `telemetry.sample_decimation = 1`).
+    pub decimation: u32,
+    /// How often the status and RT-statistics channels are published, ms, 10–60 000. Default
+    /// 100.
+    pub status_period_ms: u32,
+    /// Messages queued per client before the oldest are dropped, 16–65 536. Default 1024 (about
+    /// 1 s of one finger channel at 1 kHz): a client that stops reading costs at most this many
+    /// messages of memory, and never slows the RT thread.
+    pub client_backlog: u32,
+}
+
+impl Default for LiveConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            listen: "127.0.0.1:8765".into(),
+            allow_remote: false,
+            decimation: 1,
+            status_period_ms: 100,
+            client_backlog: 1024,
+        }
+    }
+}
+
+impl LiveConfig {
+    /// The parsed `listen` address (checked by [`LiveConfig::validate`]).
+    pub fn listen_addr(&self) -> Result<std::net::SocketAddr, Invalid> {
+        self.listen.trim().parse().map_err(|_| {
+            Invalid::new(
+                "live.listen",
+                format!("{:?}", self.listen),
+                "an IP address and port, e.g. \"127.0.0.1:8765\" or \"[::1]:8765\"",
+            )
+        })
+    }
+
+    /// Checks `live.*` (also when disabled: a bad value is a mistake either way).
+    pub fn validate(&self) -> Result<(), Invalid> {
+        let addr = self.listen_addr()?;
+        if !addr.ip().is_loopback() && !self.allow_remote {
+            return Err(Invalid::new(
+                "live.listen",
+                format!("{:?}", self.listen),
+                "a loopback address (127.0.0.1 or [::1]) unless live.allow_remote = true",
+            ));
+        }
+        range("live.decimation", self.decimation, 1, 1000, "")?;
+        range(
+            "live.status_period_ms",
+            self.status_period_ms,
+            10,
+            60_000,
+            " ms",
+        )?;
+        range("live.client_backlog", self.client_backlog, 16, 65_536, "")
     }
 }
 
@@ -897,6 +973,7 @@ impl Config {
             .validate(self.engine.max_commands_per_cycle, self.rt.period_us)?;
         self.reload.validate()?;
         self.metrics.validate()?;
+        self.live.validate()?;
         self.motion.validate()?;
         if self.finger.len() != FINGERS {
             return Err(Invalid {

@@ -102,6 +102,29 @@ pub struct DaemonOptions {
     pub summary_json: Option<PathBuf>,
     /// `--demo`: the guided grip / release / step run with live status, metrics and a plot.
     pub demo: Option<demo::DemoOptions>,
+    /// Called on the RT thread right before its loop starts and right after it ends (no
+    /// command-line flag: the zero-allocation tests read the thread's allocator counters there,
+    /// so that what the service side does around a running loop is measured on the RT side).
+    pub rt_probe: Option<RtProbe>,
+}
+
+/// Where [`DaemonOptions::rt_probe`] is called.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RtProbePoint {
+    /// Set-up done, the first cycle next.
+    LoopStart,
+    /// The loop and its shutdown cycles are over.
+    LoopEnd,
+}
+
+/// A callback on the RT thread ([`DaemonOptions::rt_probe`]); it must not allocate or block.
+#[derive(Clone)]
+pub struct RtProbe(pub Arc<dyn Fn(RtProbePoint) + Send + Sync>);
+
+impl std::fmt::Debug for RtProbe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("RtProbe")
+    }
 }
 
 /// Why the daemon could not start or finish.
@@ -274,6 +297,7 @@ pub(crate) type RtJoin = std::thread::JoinHandle<Option<EngineExit>>;
 fn spawn_rt(
     cfg: &CheckedConfig,
     engine: Engine<dyn Link, MonotonicClock>,
+    probe: Option<RtProbe>,
 ) -> Result<(RtJoin, RtSetupReport, std::sync::mpsc::Sender<bool>), DaemonError> {
     let rt_cfg = cfg.rt.clone();
     let (report_tx, report_rx) = std::sync::mpsc::channel();
@@ -288,7 +312,16 @@ fn spawn_rt(
                 return None;
             }
             match go_rx.recv() {
-                Ok(true) => Some(engine.run()),
+                Ok(true) => {
+                    if let Some(p) = &probe {
+                        (p.0)(RtProbePoint::LoopStart);
+                    }
+                    let exit = engine.run();
+                    if let Some(p) = &probe {
+                        (p.0)(RtProbePoint::LoopEnd);
+                    }
+                    Some(exit)
+                }
                 _ => None,
             }
         })
@@ -342,7 +375,7 @@ pub fn run_with(opts: DaemonOptions, tasks: Vec<ServiceTask>) -> Result<DaemonEx
     )?;
     engine.start_after_link_up(&mcu);
 
-    let (rt_thread, report, go) = spawn_rt(&cfg, engine)?;
+    let (rt_thread, report, go) = spawn_rt(&cfg, engine, opts.rt_probe.clone())?;
     let report = report.with_process(process);
     for line in report.to_string().lines() {
         tracing::info!("{line}");
@@ -431,6 +464,9 @@ pub fn run_with(opts: DaemonOptions, tasks: Vec<ServiceTask>) -> Result<DaemonEx
     }
     if cfg.metrics.enabled {
         tasks.push(crate::service::metrics::task(cfg.metrics.clone()));
+    }
+    if cfg.live.enabled {
+        tasks.push(crate::service::live::task(cfg.live.clone()));
     }
     let service = ServiceLoop {
         handles: handles.clone(),

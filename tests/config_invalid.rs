@@ -286,6 +286,36 @@ fn at_least_twenty_kinds_of_invalid_config_name_their_key() {
             &["port"],
         ),
         (
+            "live.listen not an address",
+            Box::new(set("live.listen", s("localhost:8765"))),
+            &["live.listen", "localhost:8765", "IP address and port"],
+        ),
+        (
+            "live.listen off loopback without allow_remote",
+            Box::new(set("live.listen", s("0.0.0.0:8765"))),
+            &["live.listen", "0.0.0.0:8765", "live.allow_remote"],
+        ),
+        (
+            "live.decimation 0",
+            Box::new(set("live.decimation", i(0))),
+            &["live.decimation", "0", "1..=1000"],
+        ),
+        (
+            "live.status_period_ms below 10",
+            Box::new(set("live.status_period_ms", i(1))),
+            &["live.status_period_ms", "1", "10..=60000 ms"],
+        ),
+        (
+            "live.client_backlog above 65536",
+            Box::new(set("live.client_backlog", i(1_000_000))),
+            &["live.client_backlog", "1000000", "16..=65536"],
+        ),
+        (
+            "live: unknown key",
+            Box::new(insert("live", "port", i(8765))),
+            &["port"],
+        ),
+        (
             "metrics.enabled not a bool",
             Box::new(set("metrics.enabled", s("yes"))),
             &["enabled"],
@@ -390,6 +420,19 @@ fn a_converter_width_other_than_the_wires_is_refused_naming_the_key() {
             && msg.contains("the wire carries 12-bit codes"),
         "{msg}"
     );
+}
+
+#[test]
+fn a_remote_live_view_address_is_accepted_only_when_allowed() {
+    let remote = |allow: bool| {
+        move |v: &mut toml::Value| {
+            *at(v, "live.listen") = s("0.0.0.0:8765");
+            *at(v, "live.allow_remote") = toml::Value::Boolean(allow);
+        }
+    };
+    assert!(rejected(&remote(false)).is_some());
+    assert_eq!(rejected(&remote(true)), None);
+    assert_eq!(rejected(&set("live.listen", s("[::1]:8765"))), None);
 }
 
 #[test]

@@ -14,6 +14,19 @@ if [ "${#need[@]}" -gt 0 ]; then
 fi
 rustup component list --installed 2>/dev/null | grep -q clippy || rustup component add clippy rustfmt
 
+# --- Python test clients (owner: tests/foxglove/client.py) ----------------------------------------
+# The live-view tests drive tpgd with an independent Foxglove client in Python (`websockets`).
+# pip where the interpreter allows it, else Debian's package (an externally managed python3).
+if ! python3 -c 'import websockets' 2>/dev/null; then
+  python3 -m pip install --quiet websockets 2>/dev/null || {
+    SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    $SUDO apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq python3-websockets
+  }
+  python3 -c 'import websockets' || { echo "tools/setup.sh: python3 websockets could not be installed" >&2; exit 1; }
+fi
+# --- end Python test clients ----------------------------------------------------------------------
+
 # --- vcan VM (owner: tools/vcan-vm.sh) -------------------------------------------------------------
 # The CAN tests run inside a qemu VM (this kernel has no CAN): install qemu, busybox-static, cpio,
 # kmod, xz-utils and can-utils, fetch Debian's 6.1 kernel once into ~/.cache/tpgd-vcan-vm and build

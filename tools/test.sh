@@ -23,6 +23,8 @@ echo "== cargo bench --no-run"
 cargo bench --no-run
 disk
 echo "== cargo test"
+# tools/setup.sh installed the Python Foxglove client's package: its tests must run, not skip.
+export TPGD_REQUIRE_LIVE_CLIENT=1
 cargo test --all-targets
 echo "== cargo test --doc"
 cargo test --doc

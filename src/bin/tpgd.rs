@@ -131,6 +131,7 @@ fn main() -> ExitCode {
             step_mm: cli.demo_step_mm,
             ..DemoOptions::default()
         }),
+        rt_probe: None,
     };
     // The operator side (issue 6): API socket, reload on SIGHUP / API / file change.
     let operator = tpgd::service::backend::task(opts.overrides());

@@ -23,7 +23,7 @@ use super::api::{
 use super::handles::{ServiceHandles, ServiceTask, ACK_TIMEOUT};
 use super::recording;
 use super::reload::Trigger;
-use super::reload_worker::{reload_worker, ReloadJob};
+use super::reload_worker::{self, reload_worker, ReloadJob};
 use crate::config::Overrides;
 use crate::finger::FingerState;
 use crate::protocol::FingerId;
@@ -371,32 +371,7 @@ async fn request_reload(
     jobs: &mpsc::Sender<ReloadJob>,
     timeout: Duration,
 ) -> Result<ReloadReport, ApiError> {
-    let (tx, rx) = oneshot::channel();
-    let job = ReloadJob {
-        trigger: Trigger::Api,
-        reply: Some(tx),
-    };
-    jobs.try_send(job).map_err(|_| {
-        ApiError::new(
-            ErrorKind::Busy,
-            "reload: the queue of reloads is full; try again",
-        )
-    })?;
-    match tokio::time::timeout(timeout, rx).await {
-        Ok(Ok(report)) => Ok(report),
-        Ok(Err(_)) => Err(ApiError::new(
-            ErrorKind::ShuttingDown,
-            "the daemon is shutting down",
-        )),
-        Err(_) => Err(ApiError::new(
-            ErrorKind::Busy,
-            format!(
-                "reload: timed out after {} s waiting for the reload worker; the reload may \
-                 still complete: see status.last_reload",
-                timeout.as_secs()
-            ),
-        )),
-    }
+    reload_worker::request(jobs, Trigger::Api, None, timeout).await
 }
 
 async fn run(h: ServiceHandles, overrides: Overrides) {
@@ -411,12 +386,16 @@ async fn run(h: ServiceHandles, overrides: Overrides) {
     };
     tracing::info!(socket = %path.display(), mode = format!("{:o}", cfg.api.mode), "api: listening");
     let bound = socket_identity(&path);
-    let (jobs_tx, jobs_rx) = mpsc::channel(4);
     let last = Arc::new(Mutex::new(None));
-    tokio::spawn(reload_worker(h.clone(), jobs_rx, last.clone(), overrides));
+    match h.take_reload_jobs() {
+        Some(jobs_rx) => {
+            tokio::spawn(reload_worker(h.clone(), jobs_rx, last.clone(), overrides));
+        }
+        None => tracing::error!("reload: the worker was already started; reloads may not run"),
+    }
     let backend = Arc::new(DaemonBackend {
         h: h.clone(),
-        jobs: jobs_tx,
+        jobs: h.reload_jobs.clone(),
         last_reload: last,
         test_hooks: std::env::var(TEST_HOOKS_ENV).is_ok_and(|v| v == "1"),
         stalling: Arc::new(AtomicBool::new(false)),
@@ -482,6 +461,7 @@ mod tests {
         tx.try_send(ReloadJob {
             trigger: Trigger::Sighup,
             reply: Some(first),
+            edit: None,
         })
         .unwrap();
         let e = request_reload(&tx, Duration::from_secs(60))

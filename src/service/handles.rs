@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 use std::time::Duration;
 
-use tokio::sync::{broadcast, oneshot, watch};
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
 
 use crate::config::CheckedConfig;
 use crate::rt::channels::{
@@ -18,7 +18,9 @@ use crate::rt::channels::{
 };
 use crate::rt::setup::RtSetupReport;
 use crate::rt::stats::RtStats;
-use crate::service::api::{ApiError, ErrorKind};
+use crate::service::api::{ApiError, ErrorKind, ReloadReport};
+use crate::service::reload::Trigger;
+use crate::service::reload_worker::{ConfigEdit, ReloadJob};
 use crate::service::systemd::Notifier;
 
 /// A request's acknowledgement (the engine's Applied / Retuned / Rejected event) could not be
@@ -35,6 +37,10 @@ pub enum AckError {
     #[error("the daemon is shutting down")]
     ShuttingDown,
 }
+
+/// Reload jobs queued at most (API reloads and live-view parameter changes); more are refused
+/// as busy.
+const RELOAD_QUEUE: usize = 4;
 
 /// How long a command waits for the RT thread's acknowledgement (a healthy loop answers within
 /// one period; the slack covers a loaded machine).
@@ -127,6 +133,9 @@ pub struct ServiceHandles {
     pub(crate) failure: Arc<Mutex<Option<String>>>,
     pub(crate) reload_outcome: Arc<Mutex<Option<String>>>,
     pub(crate) status_now: Arc<tokio::sync::Notify>,
+    /// The reload worker's job queue (the API task starts the worker with the receiver).
+    pub(crate) reload_jobs: mpsc::Sender<ReloadJob>,
+    pub(crate) reload_jobs_rx: Arc<Mutex<Option<mpsc::Receiver<ReloadJob>>>>,
 }
 
 impl ServiceHandles {
@@ -139,6 +148,7 @@ impl ServiceHandles {
         rt_report: RtSetupReport,
     ) -> Self {
         let (shutdown_tx, shutdown_rx) = watch::channel(false);
+        let (reload_jobs, jobs_rx) = mpsc::channel(RELOAD_QUEUE);
         Self {
             engine,
             config: Arc::new(RwLock::new(config)),
@@ -155,7 +165,31 @@ impl ServiceHandles {
             failure: Arc::new(Mutex::new(None)),
             reload_outcome: Arc::new(Mutex::new(None)),
             status_now: Arc::new(tokio::sync::Notify::new()),
+            reload_jobs,
+            reload_jobs_rx: Arc::new(Mutex::new(Some(jobs_rx))),
         }
+    }
+
+    /// Applies `edit` to the running configuration through the reload worker, as a reload of a
+    /// file with that change would be: validated whole, the changed controllers built off-RT
+    /// and swapped bumplessly (or restarted, as the change requires), each swap acknowledged by
+    /// the RT loop, counted and kept in `status.last_reload`. A refused edit changes nothing.
+    pub(crate) async fn reload_edit(
+        &self,
+        trigger: Trigger,
+        edit: ConfigEdit,
+        timeout: Duration,
+    ) -> Result<ReloadReport, ApiError> {
+        crate::service::reload_worker::request(&self.reload_jobs, trigger, Some(edit), timeout)
+            .await
+    }
+
+    /// The reload worker's job queue receiver, once (the API task, which starts the worker).
+    pub(crate) fn take_reload_jobs(&self) -> Option<mpsc::Receiver<ReloadJob>> {
+        self.reload_jobs_rx
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
     }
 
     /// Queues a request without waiting.

@@ -8,6 +8,8 @@ pub mod api;
 pub mod backend;
 /// What a service task is handed: the engine's service end, status, samples, events and the config.
 pub mod handles;
+/// The optional Foxglove live view (`[live]`): WebSocket channels and controller parameters.
+pub mod live;
 /// The optional Prometheus endpoint (`[metrics]`): status, RT histograms, events and reloads.
 pub mod metrics;
 /// Output files written without following links or clobbering (`tpgctl record`/`plot --out`).

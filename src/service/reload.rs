@@ -1,5 +1,6 @@
-//! What starts a live retune: SIGHUP (`systemctl reload tpgd`), the `reload` API request, and —
-//! when `[reload] watch_file = true` — a change of the config file itself.
+//! What starts a live retune: SIGHUP (`systemctl reload tpgd`), the `reload` API request, a
+//! live-view client's `setParameters` (`service::live`: an edit of the running configuration,
+//! [`plan_edit`]) and — when `[reload] watch_file = true` — a change of the config file itself.
 //!
 //! The file watcher (the `notify` crate, inotify on Linux) watches the file's *directory*,
 //! because editors and `install`/`cp --remove-destination` replace a file by renaming a new one
@@ -34,6 +35,8 @@ pub enum Trigger {
     Api,
     /// The watched config file changed.
     File,
+    /// A live-view client set parameters (an edit of the running configuration, no file).
+    Parameters,
 }
 
 impl Trigger {
@@ -43,6 +46,7 @@ impl Trigger {
             Trigger::Sighup => "sighup",
             Trigger::Api => "api",
             Trigger::File => "file",
+            Trigger::Parameters => "parameters",
         }
     }
 }
@@ -317,10 +321,39 @@ pub fn plan_with(
     }
     overrides(&mut parsed);
     let file = parsed.check(origin)?;
+    plan_checked(running, file, Some(table), origin)
+}
+
+/// An edit of the running configuration planned as a reload is (the live view's
+/// `setParameters`): `edit` applied to a copy of the running configuration, the result checked
+/// whole (a value out of range is refused naming its key path, as in a file), diffed and the
+/// changed controllers built. The running file's key set stays the reference of the next file
+/// reload, which therefore sets the file's values back.
+pub fn plan_edit(
+    running: &crate::config::CheckedConfig,
+    origin: &str,
+    edit: impl FnOnce(&mut crate::config::Config),
+) -> Result<ReloadPlan, PlanError> {
+    let mut new = (**running).clone();
+    edit(&mut new);
+    let checked = new.check(origin)?;
+    plan_checked(running, checked, running.file().cloned(), origin)
+}
+
+/// Diff and build for a checked new configuration (`table`: the key set the next reload
+/// compares with).
+fn plan_checked(
+    running: &crate::config::CheckedConfig,
+    file: crate::config::CheckedConfig,
+    table: Option<toml::Table>,
+    origin: &str,
+) -> Result<ReloadPlan, PlanError> {
     let diff = crate::config::diff(running, &file);
-    let config = live_part(running, file.into_inner())
-        .check(origin)?
-        .with_file(table);
+    let config = live_part(running, file.into_inner()).check(origin)?;
+    let config = match table {
+        Some(t) => config.with_file(t),
+        None => config,
+    };
     let period_s = running.period_s();
     let mut retunes = Vec::new();
     for (finger, change) in diff.retunes() {
@@ -495,6 +528,34 @@ mod plan_tests {
             p.diff.needs_restart.iter().any(|k| k.starts_with("link")),
             "{:?}",
             p.diff
+        );
+    }
+
+    #[test]
+    fn an_edit_of_the_running_configuration_plans_like_a_file() {
+        let run = running();
+        let p = plan_edit(&run, "live view", |c| c.finger[0].controller.fopid.kp = 0.5).unwrap();
+        assert_eq!(p.retunes.len(), 1);
+        assert_eq!(p.retunes[0].finger.index(), 0);
+        assert_eq!(p.retunes[0].change, ChangeKind::Bumpless);
+        assert_eq!(
+            p.retunes[0].keys,
+            vec!["finger[0].controller.fopid.kp".to_string()]
+        );
+        assert_eq!(p.config.finger[0].controller.fopid.kp, 0.5);
+        // The running file stays the reference: reloading it is a change back.
+        assert_eq!(p.config.file(), run.file());
+        let back = plan(&p.config, default_text(), "file").unwrap();
+        assert_eq!(back.retunes.len(), 1);
+        // Out of range: refused with the key path and the origin, nothing planned.
+        let e = plan_edit(&run, "live view", |c| c.finger[1].controller.fopid.lambda = 9.0)
+            .unwrap_err();
+        assert!(
+            e.to_string().starts_with(
+                "live view: finger[1].controller.fopid.lambda = 9 is not allowed: expected an \
+                 integral order in (0, 1]"
+            ),
+            "{e}"
         );
     }
 

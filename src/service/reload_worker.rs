@@ -2,7 +2,9 @@
 //!
 //! Reloads run one at a time on one task: read → [`reload::plan_with`] (parse, validate, diff,
 //! controllers built here, off-RT) → one `Retune` per changed finger, each acknowledged with the
-//! swap cycle → the running configuration replaced. systemd hears `RELOADING=1` before and
+//! swap cycle → the running configuration replaced. A live-view `setParameters` is the same job
+//! with an edit of the running configuration instead of the file ([`reload::plan_edit`]), so it
+//! is validated, swapped bumplessly, acknowledged, counted and reported exactly as a reload. systemd hears `RELOADING=1` before and
 //! `READY=1` after. A rejected file changes nothing; either way the outcome is in the log and in
 //! `status.last_reload`.
 
@@ -21,11 +23,64 @@ use crate::rt::channels::{EngineCommand, EngineEvent};
 /// files, non-blocking, so this bounds only a hung filesystem such as a dead NFS server).
 pub const RELOAD_READ_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// An edit of the running configuration (the live view's parameters).
+pub(crate) type ConfigEdit = Box<dyn FnOnce(&mut crate::config::Config) + Send>;
+
 /// A reload request for the worker; `reply` gets the outcome (API requests wait for it).
-#[derive(Debug)]
-pub(super) struct ReloadJob {
-    pub(super) trigger: Trigger,
-    pub(super) reply: Option<oneshot::Sender<ReloadReport>>,
+pub(crate) struct ReloadJob {
+    pub(crate) trigger: Trigger,
+    pub(crate) reply: Option<oneshot::Sender<ReloadReport>>,
+    /// `None`: reload the config file; `Some`: apply this edit to the running configuration.
+    pub(crate) edit: Option<ConfigEdit>,
+}
+
+impl std::fmt::Debug for ReloadJob {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReloadJob")
+            .field("trigger", &self.trigger)
+            .field("edit", &self.edit.is_some())
+            .finish()
+    }
+}
+
+/// Where a live-view parameter change says it came from (the origin in its error messages).
+pub const PARAMETERS_ORIGIN: &str = "live view setParameters";
+
+/// Queues `job` (its `reply` is set here) and waits at most `timeout` for the worker's report.
+pub(crate) async fn request(
+    jobs: &mpsc::Sender<ReloadJob>,
+    trigger: Trigger,
+    edit: Option<ConfigEdit>,
+    timeout: Duration,
+) -> Result<ReloadReport, ApiError> {
+    use super::api::ErrorKind;
+    let (tx, rx) = oneshot::channel();
+    let job = ReloadJob {
+        trigger,
+        reply: Some(tx),
+        edit,
+    };
+    jobs.try_send(job).map_err(|_| {
+        ApiError::new(
+            ErrorKind::Busy,
+            "reload: the queue of reloads is full; try again",
+        )
+    })?;
+    match tokio::time::timeout(timeout, rx).await {
+        Ok(Ok(report)) => Ok(report),
+        Ok(Err(_)) => Err(ApiError::new(
+            ErrorKind::ShuttingDown,
+            "the daemon is shutting down",
+        )),
+        Err(_) => Err(ApiError::new(
+            ErrorKind::Busy,
+            format!(
+                "reload: timed out after {} s waiting for the reload worker; the reload may \
+                 still complete: see status.last_reload",
+                timeout.as_secs()
+            ),
+        )),
+    }
 }
 
 fn unix_now_s() -> f64 {
@@ -44,6 +99,16 @@ fn rejected(trigger: Trigger, error: String) -> ReloadReport {
         needs_restart: Vec::new(),
         service_keys: Vec::new(),
         unix_time_s: unix_now_s(),
+    }
+}
+
+/// One parameter edit (the live view): planned on the running configuration and applied as a
+/// reload is.
+async fn edit_once(h: &ServiceHandles, trigger: Trigger, edit: ConfigEdit) -> ReloadReport {
+    let running = h.config_snapshot();
+    match reload::plan_edit(&running, PARAMETERS_ORIGIN, edit) {
+        Ok(plan) => apply(h, trigger, running, plan, PARAMETERS_ORIGIN).await,
+        Err(e) => rejected(trigger, e.to_string()),
     }
 }
 
@@ -80,6 +145,19 @@ async fn reload_once(h: &ServiceHandles, trigger: Trigger, overrides: &Overrides
         Ok(p) => p,
         Err(e) => return rejected(trigger, e.to_string()),
     };
+    apply(h, trigger, running, plan, &origin).await
+}
+
+/// Sends a plan's retunes (each acknowledged by the RT loop) and makes its configuration the
+/// running one; a finger whose retune failed keeps its running controller, in the loop and in
+/// the running configuration alike.
+async fn apply(
+    h: &ServiceHandles,
+    trigger: Trigger,
+    running: crate::config::CheckedConfig,
+    plan: reload::ReloadPlan,
+    origin: &str,
+) -> ReloadReport {
     let mut config = plan.config.clone().into_inner();
     let mut retunes = Vec::new();
     let mut errors = Vec::new();
@@ -117,7 +195,7 @@ async fn reload_once(h: &ServiceHandles, trigger: Trigger, overrides: &Overrides
     let applied_any = !retunes.is_empty();
     // The new file's keys become the running file's: the next reload compares with them.
     let file = plan.config.file().cloned();
-    match config.check(&origin).map(|c| match file {
+    match config.check(origin).map(|c| match file {
         Some(t) => c.with_file(t),
         None => c,
     }) {
@@ -251,19 +329,22 @@ pub(super) async fn reload_worker(
         let job = tokio::select! {
             j = jobs.recv() => match j { Some(j) => j, None => return },
             t = trig_rx.recv() => match t {
-                Some(trigger) => ReloadJob { trigger, reply: None },
+                Some(trigger) => ReloadJob { trigger, reply: None, edit: None },
                 None => continue,
             },
             s = sighup.recv() => match s {
                 Ok(()) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
-                    ReloadJob { trigger: Trigger::Sighup, reply: None }
+                    ReloadJob { trigger: Trigger::Sighup, reply: None, edit: None }
                 }
                 Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
             },
             _ = h.shutting_down() => return,
         };
         let _ = h.notifier.reloading();
-        let report = reload_once(&h, job.trigger, &overrides).await;
+        let report = match job.edit {
+            Some(edit) => edit_once(&h, job.trigger, edit).await,
+            None => reload_once(&h, job.trigger, &overrides).await,
+        };
         let _ = h.notifier.ready();
         log_reload(&report);
         h.reloads.count(report.applied, report.error.is_some());
