@@ -1,6 +1,7 @@
 //! Issue 13, item 1: the Foxglove live view of `tpgd --sim`, seen by an independent client
-//! (tests/foxglove/client.py: Python `websockets` speaking `foxglove.websocket.v1`, not the
-//! daemon's SDK). It advertises the telemetry channels, streams finger 0 at the configured rate
+//! (tests/foxglove/client.py: Python `websockets` speaking the published `foxglove.websocket.v1`
+//! protocol, not the daemon's SDK; the SDK negotiates it under the name `foxglove.sdk.v1`, and
+//! refuses the old name, which the test pins down so that a change of either shows). It advertises the telemetry channels, streams finger 0 at the configured rate
 //! with the advertised schema, retunes kp through a parameter (acknowledged, in status) and
 //! refuses λ = 9 with the validation message; a client that stops reading changes no RT figure
 //! and costs bounded memory; a port already taken stops the daemon naming `live.listen`.
@@ -113,7 +114,14 @@ fn a_foxglove_client_streams_a_finger_and_retunes_through_parameters() {
         "finger.0.controller.fopid.lambda=9",
     ]);
     let log = d.log_text();
-    assert_eq!(r["subprotocol"], "foxglove.websocket.v1", "{r}");
+    assert_eq!(r["subprotocol"], "foxglove.sdk.v1", "{r}");
+    let names = run_client(&["subprotocols", &url]);
+    assert_eq!(names["foxglove.sdk.v1"]["accepted"], true, "{names}");
+    assert_eq!(names["foxglove.websocket.v1"]["accepted"], false, "{names}");
+    assert!(
+        names["foxglove.websocket.v1"]["error"].as_str().unwrap().contains("400"),
+        "{names}"
+    );
     assert!(
         r["capabilities"].as_array().unwrap().iter().any(|c| c == "parameters"),
         "{r}"

@@ -14,7 +14,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{mpsc, watch};
 
 use super::api::{
     self, Ack, ApiError, Backend, Command, ErrorKind, FingerBoundCounts, FingerReport, LinkReport,
@@ -437,6 +437,7 @@ pub fn task(overrides: Overrides) -> ServiceTask {
 mod tests {
     use super::*;
     use crate::service::handles::AckError;
+    use tokio::sync::oneshot;
 
     #[tokio::test(flavor = "current_thread")]
     async fn an_api_reload_times_out_when_the_worker_does_not_answer() {

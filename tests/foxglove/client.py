@@ -1,7 +1,13 @@
 #!/usr/bin/env python3
-"""A Foxglove WebSocket client (subprotocol foxglove.websocket.v1), independent of the daemon's
-SDK: only the `websockets` package and the protocol as published. Used by tests/live_view.rs and
+"""A Foxglove WebSocket client, independent of the daemon's SDK: only the `websockets` package and
+the protocol as published (the foxglove.websocket.v1 specification: JSON ops, binary message
+data with opcode 1). The `foxglove` SDK's server negotiates that protocol under the name
+`foxglove.sdk.v1` (identical messages; `foxglove.websocket.v1` alone is refused with HTTP 400,
+which `subprotocols` shows). Used by tests/live_view.rs, tests/daemon_alloc.rs and
 tools/live-view-cost.py.
+
+  subprotocols URL
+      which subprotocol names the server accepts: {"foxglove.websocket.v1": ..., ...}
 
   check URL --finger N --window-s S --set NAME=VALUE --reject NAME=VALUE
       advertise -> subscribe to /tpgd/finger/N -> count samples over S seconds and check each
@@ -26,14 +32,14 @@ from urllib.parse import urlparse
 
 import websockets
 
-SUBPROTOCOL = "foxglove.websocket.v1"
+SUBPROTOCOL = "foxglove.sdk.v1"
 OP_MESSAGE_DATA = 0x01
 
 
-def connect(url, **kw):
+def connect(url, subprotocol=SUBPROTOCOL, **kw):
     return websockets.connect(
         url,
-        subprotocols=[SUBPROTOCOL],
+        subprotocols=[subprotocol],
         max_size=None,
         open_timeout=20,
         ping_interval=None,
@@ -232,6 +238,17 @@ async def check(args):
     print(json.dumps(out), flush=True)
 
 
+async def subprotocols(args):
+    out = {}
+    for name in ("foxglove.websocket.v1", "foxglove.sdk.v1"):
+        try:
+            async with connect(args.url, subprotocol=name) as ws:
+                out[name] = {"accepted": True, "negotiated": ws.subprotocol}
+        except Exception as e:  # the handshake's refusal, as the library reports it
+            out[name] = {"accepted": False, "error": str(e)}
+    print(json.dumps(out), flush=True)
+
+
 async def subscribe_all(ws, channels):
     subs = [{"id": i + 1, "channelId": c["id"]} for i, c in enumerate(channels.values())]
     await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
@@ -286,8 +303,11 @@ def main():
         s = sub.add_parser(name)
         s.add_argument("url")
         s.add_argument("--hold-s", type=float, default=10.0)
+    sp = sub.add_parser("subprotocols")
+    sp.add_argument("url")
     args = p.parse_args()
-    asyncio.run({"check": check, "stall": stall, "read": read}[args.cmd](args))
+    cmds = {"check": check, "stall": stall, "read": read, "subprotocols": subprotocols}
+    asyncio.run(cmds[args.cmd](args))
 
 
 if __name__ == "__main__":
