@@ -428,7 +428,7 @@ impl MetricsConfig {
 }
 
 /// `[live]`: the optional Foxglove live view (`service::live`, docs/operating.md "Live view"):
-/// a WebSocket server speaking `foxglove.websocket.v1`. Every key needs a restart.
+/// the Foxglove SDK's WebSocket server. Every key needs a restart.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LiveConfig {

@@ -43,7 +43,8 @@ fn client_available() -> bool {
         .status()
         .is_ok_and(|s| s.success());
     if !ok {
-        let why = "python3 with the `websockets` package is missing (bash tools/setup.sh installs it)";
+        let why =
+            "python3 with the `websockets` package is missing (bash tools/setup.sh installs it)";
         assert!(
             std::env::var("TPGD_REQUIRE_LIVE_CLIENT").as_deref() != Ok("1"),
             "{why}, and TPGD_REQUIRE_LIVE_CLIENT=1 requires it"
@@ -56,7 +57,11 @@ fn client_available() -> bool {
 fn scrape(port: u16) -> String {
     let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-    write!(s, "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
     let mut out = String::new();
     s.read_to_string(&mut out).unwrap();
     out
@@ -79,14 +84,21 @@ fn the_rt_thread_allocates_nothing_with_the_live_view_clients_and_metrics() {
             "GET /metrics (docs/operating.md \"Metrics\"). Default false. restart.\nenabled = true",
         )
         .replace("listen = \"127.0.0.1:9464\"", &format!("listen = \"127.0.0.1:{metrics}\""));
-    assert_eq!(text.matches("\nenabled = true").count(), 2, "config layout changed");
+    assert_eq!(
+        text.matches("\nenabled = true").count(),
+        2,
+        "config layout changed"
+    );
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("tpgd.toml");
     std::fs::write(
         &config,
         text.replace(
             "record_dir = \"/var/lib/tpgd/records\"",
-            &format!("record_dir = {:?}", dir.path().join("rec").display().to_string()),
+            &format!(
+                "record_dir = {:?}",
+                dir.path().join("rec").display().to_string()
+            ),
         ),
     )
     .unwrap();
@@ -118,7 +130,10 @@ fn the_rt_thread_allocates_nothing_with_the_live_view_clients_and_metrics() {
     let url = format!("ws://127.0.0.1:{live}");
     let t0 = Instant::now();
     while std::net::TcpStream::connect(("127.0.0.1", live)).is_err() {
-        assert!(t0.elapsed() < Duration::from_secs(30), "the live view never listened");
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the live view never listened"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/foxglove/client.py");
@@ -151,9 +166,16 @@ fn the_rt_thread_allocates_nothing_with_the_live_view_clients_and_metrics() {
     unsafe { libc::kill(libc::getpid(), libc::SIGTERM) };
     let exit = daemon.join().unwrap().expect("the daemon ran");
     let out = String::from_utf8_lossy(&check.stdout);
-    assert!(check.status.success(), "{out}\n{}", String::from_utf8_lossy(&check.stderr));
+    assert!(
+        check.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&check.stderr)
+    );
     let r: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
-    assert!(r["count"].as_u64().unwrap() > 1000, "the client streamed: {r}");
+    assert!(
+        r["count"].as_u64().unwrap() > 1000,
+        "the client streamed: {r}"
+    );
     assert_eq!(r["set_answer"][0]["value"], 0.003, "{r}");
     assert_eq!(r["reject_statuses"][0]["level"], 2, "{r}");
     assert!(body.contains("tpgd_cycles_total"), "{body}");

@@ -35,7 +35,12 @@ fn live_config(listen: &str, decimation: u32) -> String {
             "decimation = 1\n# Period of the /tpgd/status",
             &format!("decimation = {decimation}\n# Period of the /tpgd/status"),
         );
-    assert!(on.contains("restart.\nenabled = true\n# Address and port, \"IP:PORT\". Default \"127.0.0.1:8765\""), "config layout changed");
+    assert!(
+        on.contains(
+            "restart.\nenabled = true\n# Address and port, \"IP:PORT\". Default \"127.0.0.1:8765\""
+        ),
+        "config layout changed"
+    );
     on
 }
 
@@ -53,7 +58,8 @@ fn client_available() -> bool {
         .status()
         .is_ok_and(|s| s.success());
     if !ok {
-        let why = "python3 with the `websockets` package is missing (bash tools/setup.sh installs it)";
+        let why =
+            "python3 with the `websockets` package is missing (bash tools/setup.sh installs it)";
         assert!(
             std::env::var("TPGD_REQUIRE_LIVE_CLIENT").as_deref() != Ok("1"),
             "{why}, and TPGD_REQUIRE_LIVE_CLIENT=1 requires it"
@@ -119,11 +125,18 @@ fn a_foxglove_client_streams_a_finger_and_retunes_through_parameters() {
     assert_eq!(names["foxglove.sdk.v1"]["accepted"], true, "{names}");
     assert_eq!(names["foxglove.websocket.v1"]["accepted"], false, "{names}");
     assert!(
-        names["foxglove.websocket.v1"]["error"].as_str().unwrap().contains("400"),
+        names["foxglove.websocket.v1"]["error"]
+            .as_str()
+            .unwrap()
+            .contains("400"),
         "{names}"
     );
     assert!(
-        r["capabilities"].as_array().unwrap().iter().any(|c| c == "parameters"),
+        r["capabilities"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|c| c == "parameters"),
         "{r}"
     );
     // The shared telemetry channels, exactly.
@@ -144,9 +157,24 @@ fn a_foxglove_client_streams_a_finger_and_retunes_through_parameters() {
             "schemaName": "tpgd.FingerSample", "schemaEncoding": "jsonschema"}),
         "{r}"
     );
-    for field in ["reference_mm", "position_mm", "error_mm", "rho_mm", "eps", "valve_v", "pa_kpa", "pb_kpa", "mode", "fault"] {
+    for field in [
+        "reference_mm",
+        "position_mm",
+        "error_mm",
+        "rho_mm",
+        "eps",
+        "valve_v",
+        "pa_kpa",
+        "pb_kpa",
+        "mode",
+        "fault",
+    ] {
         assert!(
-            r["schema_properties"].as_array().unwrap().iter().any(|p| p == field),
+            r["schema_properties"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|p| p == field),
             "{field} not in the schema: {r}"
         );
     }
@@ -156,7 +184,10 @@ fn a_foxglove_client_streams_a_finger_and_retunes_through_parameters() {
     // configured rate within a loaded machine's slack.
     assert_eq!(r["cycle_steps"], serde_json::json!([1]), "{r}");
     let rate = r["rate_hz"].as_f64().unwrap();
-    assert!((800.0..=1200.0).contains(&rate), "rate {rate} Hz, expected 1000: {r}");
+    assert!(
+        (800.0..=1200.0).contains(&rate),
+        "rate {rate} Hz, expected 1000: {r}"
+    );
     let count = r["count"].as_u64().unwrap();
     let span = r["cycle_span"].as_u64().unwrap();
     assert_eq!(span + 1, count, "one message per cycle: {r}");
@@ -222,8 +253,14 @@ fn a_foxglove_client_streams_a_finger_and_retunes_through_parameters() {
         "--reject",
         "finger.0.controller.fopid.mu=0",
     ]);
-    assert_eq!(again["parameters"]["finger.0.controller.fopid.kp"], 0.002, "{again}");
-    assert_eq!(again["parameters"]["finger.0.controller.fopid.lambda"], 1.0, "{again}");
+    assert_eq!(
+        again["parameters"]["finger.0.controller.fopid.kp"], 0.002,
+        "{again}"
+    );
+    assert_eq!(
+        again["parameters"]["finger.0.controller.fopid.lambda"], 1.0,
+        "{again}"
+    );
     assert!(d.stop().success(), "{}", d.log_text());
 }
 
@@ -237,11 +274,20 @@ struct Phase {
 }
 
 fn bins(v: &Value, key: &str) -> Vec<u64> {
-    v[key].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect()
+    v[key]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap())
+        .collect()
 }
 
 fn p99(a: &[u64], b: &[u64]) -> f64 {
-    let d: Vec<u64> = b.iter().zip(a.iter().chain(std::iter::repeat(&0))).map(|(y, x)| y - x).collect();
+    let d: Vec<u64> = b
+        .iter()
+        .zip(a.iter().chain(std::iter::repeat(&0)))
+        .map(|(y, x)| y - x)
+        .collect();
     let n: u64 = d.iter().sum();
     let mut acc = 0;
     for (i, c) in d.iter().enumerate() {
@@ -262,7 +308,10 @@ fn phase(d: &Daemon, secs: f64) -> Phase {
     std::thread::sleep(Duration::from_secs_f64(secs));
     let (s1, st1) = (d.call(r#"{"cmd":"stats"}"#), d.status());
     Phase {
-        wake_p99_us: p99(&bins(&s0, "wake_latency_bins"), &bins(&s1, "wake_latency_bins")),
+        wake_p99_us: p99(
+            &bins(&s0, "wake_latency_bins"),
+            &bins(&s1, "wake_latency_bins"),
+        ),
         exec_p99_us: p99(&bins(&s0, "exec_time_bins"), &bins(&s1, "exec_time_bins")),
         overruns: counter(&st1, "overruns") - counter(&st0, "overruns"),
         missed: counter(&st1, "missed_periods") - counter(&st0, "missed_periods"),
@@ -313,7 +362,11 @@ fn a_stalled_client_changes_no_rt_figure_and_its_memory_is_bounded() {
     // The server's queue for it fills (the SDK says so), then memory stays put.
     let t0 = Instant::now();
     while !d.log_text().contains("outbox for client") {
-        assert!(t0.elapsed() < Duration::from_secs(20), "the stalled client's queue never filled:\n{}", d.log_text());
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the stalled client's queue never filled:\n{}",
+            d.log_text()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
     let rss0 = rss_kib(pid);

@@ -782,7 +782,7 @@ pub struct RtReport {
 /// The outcome of a reload.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ReloadReport {
-    /// What triggered it: `sighup`, `api`, `file`.
+    /// What triggered it: `sighup`, `api`, `file`, `parameters` (a live-view client).
     pub trigger: String,
     /// Applied (possibly with keys needing a restart) or rejected whole.
     pub applied: bool,

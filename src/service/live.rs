@@ -1,5 +1,7 @@
-//! The optional Foxglove live view (`[live]`, docs/operating.md "Live view"): a WebSocket server
-//! speaking `foxglove.websocket.v1` (the `foxglove` SDK's server) on the service runtime.
+//! The optional Foxglove live view (`[live]`, docs/operating.md "Live view"): the `foxglove` SDK's
+//! WebSocket server on the service runtime. It speaks the published `foxglove.websocket.v1`
+//! protocol under the name the SDK negotiates, `foxglove.sdk.v1` (the same messages; a client
+//! offering only the old name is refused by the SDK's handshake).
 //!
 //! # Channels
 //! Exactly the telemetry channels of [`super::telemetry`] (the ones MCAP recordings carry):
@@ -24,8 +26,9 @@
 //! The SDK queues each client's messages in a bounded queue of `live.client_backlog` messages
 //! and drops the oldest when it is full; a client whose control queue (status, parameter
 //! answers) fills is disconnected. Logging a message is a non-blocking push into those queues,
-//! so a client that stops reading costs at most that many messages of memory and slows neither
-//! the publisher nor, in any case, the RT thread (which never waits for the service side).
+//! so a client that stops reading costs at most that many messages of memory (plus the kernel's
+//! socket send buffer) and slows neither the publisher nor, in any case, the RT thread (which
+//! never waits for the service side).
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -133,7 +136,11 @@ impl ParamName {
 
     /// Every parameter, finger by finger.
     pub fn all() -> impl Iterator<Item = ParamName> {
-        (0..FINGERS).flat_map(|finger| PARAMETER_KEYS.into_iter().map(move |key| ParamName { finger, key }))
+        (0..FINGERS).flat_map(|finger| {
+            PARAMETER_KEYS
+                .into_iter()
+                .map(move |key| ParamName { finger, key })
+        })
     }
 }
 
@@ -341,7 +348,7 @@ async fn serve(h: ServiceHandles, cfg: LiveConfig) {
         }
     };
     tracing::info!(
-        "live view listening on ws://{} (foxglove.websocket.v1)",
+        "live view listening on ws://{} (subprotocol foxglove.sdk.v1)",
         SocketAddr::new(addr.ip(), server.port())
     );
     *server_slot.lock().unwrap_or_else(|p| p.into_inner()) = Some(server);
@@ -483,7 +490,9 @@ mod tests {
             );
         }
         assert_eq!(
-            ParamName::parse("finger.0.controller.fopid.kp").unwrap().config_key(),
+            ParamName::parse("finger.0.controller.fopid.kp")
+                .unwrap()
+                .config_key(),
             "finger[0].controller.fopid.kp"
         );
         for bad in [
@@ -504,9 +513,18 @@ mod tests {
         ])
         .unwrap();
         assert_eq!(ok[0].1, 0.5);
-        assert_eq!(ok[1], (ParamName::parse("finger.2.controller.ac_ppf.rho0_mm").unwrap(), 40.0));
+        assert_eq!(
+            ok[1],
+            (
+                ParamName::parse("finger.2.controller.ac_ppf.rho0_mm").unwrap(),
+                40.0
+            )
+        );
         let e = parse_request(&[Parameter::float64("finger.0.controller.gain", 1.0)]).unwrap_err();
-        assert!(e.contains("not a parameter of tpgd") && e.contains("fopid.kp"), "{e}");
+        assert!(
+            e.contains("not a parameter of tpgd") && e.contains("fopid.kp"),
+            "{e}"
+        );
         let e = parse_request(&[Parameter::string("finger.0.controller.fopid.kp", "high")])
             .unwrap_err();
         assert!(

@@ -548,8 +548,10 @@ mod plan_tests {
         let back = plan(&p.config, default_text(), "file").unwrap();
         assert_eq!(back.retunes.len(), 1);
         // Out of range: refused with the key path and the origin, nothing planned.
-        let e = plan_edit(&run, "live view", |c| c.finger[1].controller.fopid.lambda = 9.0)
-            .unwrap_err();
+        let e = plan_edit(&run, "live view", |c| {
+            c.finger[1].controller.fopid.lambda = 9.0
+        })
+        .unwrap_err();
         assert!(
             e.to_string().starts_with(
                 "live view: finger[1].controller.fopid.lambda = 9 is not allowed: expected an \
