@@ -102,7 +102,8 @@ pub struct DaemonOptions {
     pub summary_json: Option<PathBuf>,
     /// `--demo`: the guided grip / release / step run with live status, metrics and a plot.
     pub demo: Option<demo::DemoOptions>,
-    /// Called on the RT thread right before its loop starts and right after it ends (no
+    /// Called on the RT thread right before its loop starts and right after it ends (before the
+    /// engine is dropped; no
     /// command-line flag: the zero-allocation tests read the thread's allocator counters there,
     /// so that what the service side does around a running loop is measured on the RT side).
     pub rt_probe: Option<RtProbe>,
@@ -113,7 +114,8 @@ pub struct DaemonOptions {
 pub enum RtProbePoint {
     /// Set-up done, the first cycle next.
     LoopStart,
-    /// The loop and its shutdown cycles are over.
+    /// The loop and its shutdown cycles are over (before the engine's memory is freed, which is
+    /// teardown, not the loop).
     LoopEnd,
 }
 
@@ -316,11 +318,11 @@ fn spawn_rt(
                     if let Some(p) = &probe {
                         (p.0)(RtProbePoint::LoopStart);
                     }
-                    let exit = engine.run();
-                    if let Some(p) = &probe {
-                        (p.0)(RtProbePoint::LoopEnd);
-                    }
-                    Some(exit)
+                    Some(engine.run_then(|| {
+                        if let Some(p) = &probe {
+                            (p.0)(RtProbePoint::LoopEnd);
+                        }
+                    }))
                 }
                 _ => None,
             }

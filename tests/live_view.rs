@@ -116,10 +116,7 @@ fn a_foxglove_client_streams_a_finger_and_retunes_through_parameters() {
         &window_s.to_string(),
         "--set",
         "finger.0.controller.fopid.kp=0.002",
-        "--reject",
-        "finger.0.controller.fopid.lambda=9",
     ]);
-    let log = d.log_text();
     assert_eq!(r["subprotocol"], "foxglove.sdk.v1", "{r}");
     let names = run_client(&["subprotocols", &url]);
     assert_eq!(names["foxglove.sdk.v1"]["accepted"], true, "{names}");
@@ -221,12 +218,14 @@ fn a_foxglove_client_streams_a_finger_and_retunes_through_parameters() {
         "{s}"
     );
     // λ = 9: refused with the validation message, the old value answered, nothing retuned.
+    let r = run_client(&["set", &url, "finger.0.controller.fopid.lambda=9"]);
+    let log = d.log_text();
     assert_eq!(
-        r["reject_answer"],
+        r["answer"],
         serde_json::json!([{"name": "finger.0.controller.fopid.lambda", "type": "float64", "value": 1.0}]),
         "{r}"
     );
-    let st = &r["reject_statuses"];
+    let st = &r["statuses"];
     assert_eq!(st.as_array().unwrap().len(), 1, "{r}");
     assert_eq!(st[0]["level"], 2, "an error status: {r}");
     let msg = st[0]["message"].as_str().unwrap();
@@ -250,8 +249,6 @@ fn a_foxglove_client_streams_a_finger_and_retunes_through_parameters() {
         "0.2",
         "--set",
         "finger.0.controller.fopid.kp=0.002",
-        "--reject",
-        "finger.0.controller.fopid.mu=0",
     ]);
     assert_eq!(
         again["parameters"]["finger.0.controller.fopid.kp"], 0.002,

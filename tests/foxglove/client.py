@@ -14,6 +14,8 @@ tools/live-view-cost.py.
       against the advertised JSON Schema -> getParameters -> setParameters NAME=VALUE (answered
       with the new value?) -> setParameters of the rejected value (answered with the old value
       and an error status?). Prints one JSON object with what it saw.
+  set URL NAME=VALUE
+      setParameters of one value; prints the answer and any status messages.
   stall URL --hold-s S
       subscribes to every channel, then stops reading (a tiny receive buffer, no recv calls)
       for S seconds. Prints {"stalled": true} once subscribed.
@@ -230,12 +232,23 @@ async def check(args):
         out["set_answer"] = params
         out["set_statuses"] = statuses
 
-        name, value = name_value(args.reject)
-        await ws.send(json.dumps({"op": "setParameters", "parameters": [{"name": name, "value": value}], "id": "reject"}))
-        params, statuses = await expect_parameter_values(ws, "reject")
-        out["reject_answer"] = params
-        out["reject_statuses"] = statuses
+        if args.reject:
+            name, value = name_value(args.reject)
+            await ws.send(json.dumps({"op": "setParameters", "parameters": [{"name": name, "value": value}], "id": "reject"}))
+            params, statuses = await expect_parameter_values(ws, "reject")
+            out["reject_answer"] = params
+            out["reject_statuses"] = statuses
     print(json.dumps(out), flush=True)
+
+
+async def set_one(args):
+    """setParameters NAME=VALUE alone: the answer and the status messages."""
+    async with connect(args.url) as ws:
+        await handshake(ws)
+        name, value = name_value(args.param)
+        await ws.send(json.dumps({"op": "setParameters", "parameters": [{"name": name, "value": value}], "id": "set"}))
+        params, statuses = await expect_parameter_values(ws, "set")
+    print(json.dumps({"answer": params, "statuses": statuses}), flush=True)
 
 
 async def subprotocols(args):
@@ -298,15 +311,18 @@ def main():
     c.add_argument("--finger", type=int, default=0)
     c.add_argument("--window-s", type=float, default=2.0)
     c.add_argument("--set", required=True)
-    c.add_argument("--reject", required=True)
+    c.add_argument("--reject")
     for name in ("stall", "read"):
         s = sub.add_parser(name)
         s.add_argument("url")
         s.add_argument("--hold-s", type=float, default=10.0)
+    so = sub.add_parser("set")
+    so.add_argument("url")
+    so.add_argument("param")
     sp = sub.add_parser("subprotocols")
     sp.add_argument("url")
     args = p.parse_args()
-    cmds = {"check": check, "stall": stall, "read": read, "subprotocols": subprotocols}
+    cmds = {"check": check, "stall": stall, "read": read, "set": set_one, "subprotocols": subprotocols}
     asyncio.run(cmds[args.cmd](args))
 
 

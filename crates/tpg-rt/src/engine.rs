@@ -315,11 +315,19 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
 
     /// Runs until the service asks to stop, then sends the safe outputs for
     /// `shutdown_cycles` cycles and returns the statistics.
-    pub fn run(mut self) -> EngineExit {
+    pub fn run(self) -> EngineExit {
+        self.run_then(|| {})
+    }
+
+    /// [`Engine::run`], calling `before_teardown` on this thread once the loop and its shutdown
+    /// cycles are over and before the engine's memory is freed (the daemon's zero-allocation
+    /// test reads the thread's allocator counters there).
+    pub fn run_then(mut self, before_teardown: impl FnOnce()) -> EngineExit {
         while !self.rt.shared.stop_requested() {
             self.run_cycle();
         }
         let sent = self.shutdown();
+        before_teardown();
         self.into_exit(sent)
     }
 
