@@ -4,6 +4,8 @@
 //! tokio service side and the daemon's start-up wiring, over the lower crates, which it
 //! re-exports under their layer names.
 
+/// `tpgctl commission`: homing, checks, identification, fit, tuning and the applied reload.
+pub mod commission;
 /// The TOML configuration schema, its validation and the reload diff.
 pub mod config;
 /// Start-up and shutdown of the daemon: RT thread, service runtime, systemd, extension points.
