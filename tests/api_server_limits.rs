@@ -31,6 +31,7 @@ impl Backend for Timed {
             mcu: Default::default(),
             rt: RtReport::default(),
             last_reload: None,
+            config_file: None,
         }
     }
 

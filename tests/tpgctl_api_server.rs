@@ -62,6 +62,7 @@ impl Backend for Scripted {
                 ..Default::default()
             },
             last_reload: None,
+            config_file: None,
         }
     }
 

@@ -656,6 +656,9 @@ pub struct StatusReport {
     pub rt: RtReport,
     /// The last reload (none yet: `null`).
     pub last_reload: Option<ReloadReport>,
+    /// The config file the daemon runs and a reload re-reads (`null`: the embedded default).
+    #[serde(default)]
+    pub config_file: Option<PathBuf>,
 }
 
 /// One finger in a [`StatusReport`].
