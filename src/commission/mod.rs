@@ -34,6 +34,12 @@ use crate::finger::FingerConfig;
 pub mod apply;
 /// Sensor and valve checks: the pure analysis of the experiments.
 pub mod checks;
+/// `tpgctl commission` on a terminal.
+pub mod cli;
+/// The fitter and the tuner as the wizard's lab.
+pub mod lab;
+/// The wizard's rig on a running daemon (the API socket).
+pub mod live;
 
 use apply::{ApplyError, Fragment, Proposal, Reloader};
 use checks::FingerCheck;
@@ -136,6 +142,8 @@ pub trait Rig {
     fn check(&mut self, finger: usize) -> Result<FingerCheck, StepFailure>;
     /// Runs the identification experiment on `finger`, recording to `out`; a one-line summary.
     fn identify(&mut self, finger: usize, out: &Path) -> Result<String, StepFailure>;
+    /// Clears `finger`'s latched fault (it then idles in its hold).
+    fn clear_fault(&mut self, finger: usize) -> Result<(), StepFailure>;
     /// Makes sure no finger moves: every finger not already stopped is put in its hold (or
     /// stop reaction); one line per finger saying what it does now.
     fn hold(&mut self) -> Vec<String>;
@@ -288,6 +296,53 @@ fn prepare_dir(dir: &Path) -> Result<(), String> {
     }
 }
 
+/// A finger that failed to home is a finger whose valve, sensors or supply may be wrong: homing
+/// drives by the configured valve sign and detects the stop by chamber B's pressure, so a
+/// reversed valve, swapped chamber sensors or a closed supply all end it with a fault that does
+/// not say which. The checks' drives tell them apart, so the wizard clears the homing fault and
+/// runs them on the finger where it stands (they are bounded by the soft limits in the daemon's
+/// reading, which after power-up counts from where the MCU started), and names what they find.
+fn diagnose_homing(rig: &mut dyn Rig, ui: &mut dyn Ui, f: StepFailure) -> StepFailure {
+    let Some(i) = f.finger else {
+        return f;
+    };
+    ui.say(&format!(
+        "[home] finger {i}: {}; running the checks on it to find out why",
+        f.problem
+    ));
+    if let Err(e) = rig.clear_fault(i) {
+        return StepFailure::finger(
+            i,
+            format!("{} (clearing the fault for the checks failed: {})", f.problem, e.problem),
+        );
+    }
+    match rig.check(i) {
+        Ok(c) if !c.passed() => {
+            for l in c.to_string().lines() {
+                ui.say(&format!("[home] check: {l}"));
+            }
+            let found = c
+                .problems
+                .iter()
+                .map(|p| p.to_string())
+                .collect::<Vec<_>>()
+                .join("; ");
+            StepFailure::finger(i, format!("{}; the checks found: {found}", f.problem))
+        }
+        Ok(_) => StepFailure::finger(
+            i,
+            format!(
+                "{}; the checks found nothing wrong with the valve, sensors, supply or encoder:                  see the homing settings ([finger.homing])",
+                f.problem
+            ),
+        ),
+        Err(e) => StepFailure::finger(
+            i,
+            format!("{} (the checks could not run: {})", f.problem, e.problem),
+        ),
+    }
+}
+
 /// Runs the wizard (module docs).
 pub fn run(
     opts: &Options,
@@ -363,7 +418,10 @@ pub fn run(
     let t0 = Instant::now();
     match rig.home(&opts.fingers) {
         Ok(lines) => lines.iter().for_each(|l| ui.say(&format!("[home] {l}"))),
-        Err(f) => return Err(fail(rig, ui, Step::Home, f)),
+        Err(f) => {
+            let f = diagnose_homing(rig, ui, f);
+            return Err(fail(rig, ui, Step::Home, f));
+        }
     }
     timed(ui, Step::Home, None, t0);
 
@@ -688,6 +746,10 @@ mod tests {
             std::fs::write(out, "rows").unwrap();
             Ok("recorded".into())
         }
+        fn clear_fault(&mut self, finger: usize) -> Result<(), StepFailure> {
+            self.log.borrow_mut().push(format!("reset {finger}"));
+            Ok(())
+        }
         fn hold(&mut self) -> Vec<String> {
             self.log.borrow_mut().push("hold".into());
             (0..3).map(|i| format!("finger {i}: idle [hold]")).collect()
@@ -847,7 +909,7 @@ mod tests {
     #[test]
     fn every_failing_step_stops_the_wizard_naming_it_and_holds_the_fingers() {
         let cases: Vec<(Option<(Step, usize, String)>, Option<(Step, usize)>, Step, &str)> = vec![
-            (Some((Step::Home, 1, "homing_timeout".into())), None, Step::Home, "home [1]"),
+            (Some((Step::Home, 1, "homing_timeout".into())), None, Step::Home, "check 1"),
             (Some((Step::Check, 1, "socket".into())), None, Step::Check, "check 1"),
             (Some((Step::Identify, 1, "refused".into())), None, Step::Identify, "identify 1"),
             (None, Some((Step::Fit, 1)), Step::Fit, "fit 1"),
@@ -885,6 +947,31 @@ mod tests {
         assert!(e.problem.contains("reversed valve sign"), "{e}");
         assert!(e.problem.contains("finger[1].valve_sign = -1"), "{e}");
         assert_eq!(*log.borrow(), ["home [1]", "check 1", "hold"]);
+    }
+
+    #[test]
+    fn a_failed_homing_is_diagnosed_by_the_checks_and_their_problem_named() {
+        let (_d, mut rig, lab, log, opts) = setup(
+            Some((Step::Home, 1, "homing faulted: homing_timeout".into())),
+            None,
+        );
+        rig.check_problem = Some(checks::CheckProblem::NoSupply {
+            finger: 1,
+            max_kpa: 3.0,
+            need_kpa: 120.0,
+            supply_kpa: 600.0,
+        });
+        let e = run(&opts, &mut rig, &lab, &mut Quiet(vec![], None)).unwrap_err();
+        assert_eq!(e.step, Step::Home);
+        assert_eq!(e.finger, Some(1));
+        assert!(e.problem.contains("homing_timeout"), "{e}");
+        assert!(e.problem.contains("the checks found: finger 1: no supply pressure"), "{e}");
+        assert_eq!(*log.borrow(), ["home [1]", "reset 1", "check 1", "hold"]);
+        // Checks that pass: the homing settings are named instead.
+        let (_d, mut rig, lab, _log, opts) =
+            setup(Some((Step::Home, 1, "homing faulted: homing_timeout".into())), None);
+        let e = run(&opts, &mut rig, &lab, &mut Quiet(vec![], None)).unwrap_err();
+        assert!(e.problem.contains("[finger.homing]"), "{e}");
     }
 
     #[test]
