@@ -517,6 +517,7 @@ fn state_text(s: &tpgd::finger::FingerState) -> String {
         Idle => "idle".into(),
         Tracking => "tracking".into(),
         Homing => "homing".into(),
+        OpenLoop => "open_loop".into(),
         Fault(r) => format!("fault({r:?})"),
     }
 }

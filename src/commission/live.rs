@@ -78,6 +78,7 @@ pub fn finger_line(f: &api::FingerReport) -> String {
         FingerState::Idle => "idle".to_string(),
         FingerState::Tracking => "tracking".to_string(),
         FingerState::Homing => "homing".to_string(),
+        FingerState::OpenLoop => "open loop".to_string(),
         FingerState::Fault(r) => format!("fault {}", r.name()),
     };
     format!(
@@ -170,6 +171,17 @@ impl Rig for LiveRig {
 
     fn identify(&mut self, finger: usize, out: &Path) -> Result<String, StepFailure> {
         super::live_steps::identify(self, finger, out)
+    }
+
+    fn clear_fault(&mut self, finger: usize) -> Result<(), StepFailure> {
+        self.call(&Request::Reset {
+            finger: Some(finger),
+        })
+        .map(drop)
+        .map_err(|mut f| {
+            f.finger = Some(finger);
+            f
+        })
     }
 
     fn hold(&mut self) -> Vec<String> {

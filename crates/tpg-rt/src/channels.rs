@@ -29,6 +29,7 @@ use serde::Serialize;
 
 use crate::seqlock::SeqLock;
 use crate::stats::{RtCounters, RtStats};
+use tpg_control::excite::{ProgramEnd, ValveProgram};
 use tpg_control::finger::{FaultReason, FingerState, StopAction};
 use tpg_control::homing::{HomingEvent, HomingPhase, HomingStatus};
 use tpg_control::{Controller, Reference};
@@ -105,6 +106,19 @@ pub enum EngineCommand {
         /// Addressed fingers.
         target: Target,
     },
+    /// Play an open-loop valve program on one finger (`tpg_control::excite`), starting this
+    /// cycle; built and validated off-RT (`ValveProgram::validate`). Acknowledged by
+    /// [`EngineEvent::Applied`] at its start; its end is [`EngineEvent::ProgramEnded`] and the
+    /// status's `program_*` fields. A finger in a fault, without feedback, or outside the
+    /// program's window refuses it ([`RejectReason::FingerFaulted`], [`RejectReason::NoFeedback`],
+    /// [`RejectReason::OutsideWindow`]); the program it replaces comes back as
+    /// [`Handback::Program`].
+    Excite {
+        /// The finger.
+        finger: FingerId,
+        /// The program.
+        program: Box<ValveProgram>,
+    },
     /// Swap in a controller built off-RT (bumpless when its orders and memory match, see
     /// `Controller::transfer_state_from`); the old one comes back as [`Handback::Controller`].
     Retune {
@@ -170,6 +184,7 @@ impl EngineCommand {
             EngineCommand::SetReferences { .. } => "set_references",
             EngineCommand::Hold { .. } => "hold",
             EngineCommand::Home { .. } => "home",
+            EngineCommand::Excite { .. } => "excite",
             EngineCommand::Retune { .. } => "retune",
             EngineCommand::EStop => "estop",
             EngineCommand::Reset { .. } => "reset",
@@ -207,6 +222,8 @@ pub enum Handback {
     },
     /// A reference replaced by a newer one (only those owning heap memory come back).
     Reference(Reference),
+    /// An open-loop program replaced by a newer one.
+    Program(Box<ValveProgram>),
     /// The answer to [`EngineCommand::Stats`].
     Stats {
         /// The request.
@@ -245,6 +262,10 @@ pub enum RejectReason {
     Homing,
     /// Homing asked for while link-up runs (the valves are not enabled yet).
     LinkingUp,
+    /// No position feedback from the finger yet: an open-loop program has nothing to guard with.
+    NoFeedback,
+    /// The finger is outside the open-loop program's window (soft limits minus its margin).
+    OutsideWindow,
 }
 
 /// Why the engine forgot that the fingers were homed.
@@ -352,6 +373,23 @@ pub enum EngineEvent {
         cycle: u64,
         /// Why.
         reason: HomeLostReason,
+    },
+    /// A finger's open-loop program ended (the `excite` request `id`): completed, a guard
+    /// tripped, a fault, or another command superseded it.
+    ProgramEnded {
+        /// The `excite` request.
+        id: RequestId,
+        /// Whose.
+        #[serde(serialize_with = "ser_finger")]
+        finger: FingerId,
+        /// Cycle.
+        cycle: u64,
+        /// How.
+        end: ProgramEnd,
+        /// The segment that was playing.
+        segment: u32,
+        /// The position then, mm.
+        position_mm: f64,
     },
     /// A finger's reference started a new segment (the envelope restarted).
     SegmentStarted {
@@ -540,6 +578,12 @@ pub struct FingerStatus {
     pub homing: HomingStatus,
     /// `homing.required`: position commands are refused until homed.
     pub homing_required: bool,
+    /// The last `excite` request started on this finger (0: none yet).
+    pub program_id: RequestId,
+    /// The segment of that program playing (or last played).
+    pub program_segment: u32,
+    /// How it ended (None: still playing, or none yet).
+    pub program_end: Option<ProgramEnd>,
 }
 
 /// The live status the service reads without locks: written by the RT thread every cycle.
@@ -595,7 +639,7 @@ impl EngineStatus {
 }
 
 /// Words per [`FingerStatus`] in the sequence lock.
-const FINGER_WORDS: usize = 14;
+const FINGER_WORDS: usize = 16;
 /// Words of [`LinkCounters`].
 const LINK_WORDS: usize = 16;
 /// Words of the whole [`EngineStatus`].
@@ -684,6 +728,8 @@ impl EngineStatus {
             w.u64(u64::from(f.bound_exits));
             w.u64(u64::from(f.bound_reopens));
             w.u64(encode_homing(f.homing) | u64::from(f.homing_required) << 8);
+            w.u64(f.program_id);
+            w.u64(encode_program_end(f.program_end) | u64::from(f.program_segment) << 32);
         }
         let r = &self.rt;
         w.u64(r.cycles);
@@ -753,6 +799,9 @@ impl EngineStatus {
             bound_reopens: r.u64() as u32,
             homing: decode_homing(r.peek()),
             homing_required: (r.u64() >> 8) & 1 != 0,
+            program_id: r.u64(),
+            program_end: decode_program_end(r.peek()),
+            program_segment: (r.u64() >> 32) as u32,
         });
         let rt = RtCounters {
             cycles: r.u64(),
@@ -1143,6 +1192,7 @@ fn encode_state(s: FingerState) -> u64 {
         FingerState::Idle => 0,
         FingerState::Tracking => 1,
         FingerState::Homing => 3,
+        FingerState::OpenLoop => 4,
         FingerState::Fault(r) => {
             let (code, bits) = match r {
                 FaultReason::StaleFeedback => (0, 0),
@@ -1174,6 +1224,7 @@ fn decode_state(w: u64) -> FingerState {
         0 => FingerState::Idle,
         1 => FingerState::Tracking,
         3 => FingerState::Homing,
+        4 => FingerState::OpenLoop,
         _ => FingerState::Fault(match (w >> 8) & 0xFF {
             0 => FaultReason::StaleFeedback,
             1 => FaultReason::SoftLimit,
@@ -1193,6 +1244,35 @@ fn decode_state(w: u64) -> FingerState {
             16 => FaultReason::HomingWrongDirection,
             _ => FaultReason::LinkFault,
         }),
+    }
+}
+
+/// How a program ended, in the low 32 bits: 0 none, 1 completed, 2 window, 3 speed, 4
+/// superseded, 5 + the fault's [`encode_state`] code and bits × 256 for a fault.
+fn encode_program_end(e: Option<ProgramEnd>) -> u64 {
+    match e {
+        None => 0,
+        Some(ProgramEnd::Completed) => 1,
+        Some(ProgramEnd::Window) => 2,
+        Some(ProgramEnd::Speed) => 3,
+        Some(ProgramEnd::Superseded) => 4,
+        Some(ProgramEnd::Fault(r)) => 5 | (encode_state(FingerState::Fault(r)) >> 8) << 8,
+    }
+}
+
+/// Inverse of [`encode_program_end`] (reads the low 32 bits).
+fn decode_program_end(w: u64) -> Option<ProgramEnd> {
+    let w = w & 0xFFFF_FFFF;
+    match w & 0xFF {
+        0 => None,
+        1 => Some(ProgramEnd::Completed),
+        2 => Some(ProgramEnd::Window),
+        3 => Some(ProgramEnd::Speed),
+        4 => Some(ProgramEnd::Superseded),
+        _ => match decode_state(2 | (w >> 8) << 8) {
+            FingerState::Fault(r) => Some(ProgramEnd::Fault(r)),
+            _ => Some(ProgramEnd::Fault(FaultReason::LinkFault)),
+        },
     }
 }
 
@@ -1258,6 +1338,13 @@ mod tests {
                 HomingStatus::Homing(HomingPhase::Seek),
             ][i];
             fs.homing_required = i != 1;
+            fs.program_id = k + 11;
+            fs.program_segment = i as u32 * 7;
+            fs.program_end = [
+                None,
+                Some(ProgramEnd::Speed),
+                Some(ProgramEnd::Fault(FaultReason::SensorFault(0x0A))),
+            ][i];
         }
         s.rt.cycles = k;
         s.rt.overruns = 2;
@@ -1287,7 +1374,12 @@ mod tests {
     fn every_state_round_trips() {
         let mut reasons = FaultReason::ALL;
         reasons[4] = FaultReason::SensorFault(0xA5);
-        let mut states = vec![FingerState::Idle, FingerState::Tracking, FingerState::Homing];
+        let mut states = vec![
+            FingerState::Idle,
+            FingerState::Tracking,
+            FingerState::Homing,
+            FingerState::OpenLoop,
+        ];
         states.extend(reasons.map(FingerState::Fault));
         for s in states {
             assert_eq!(decode_state(encode_state(s)), s, "{s:?}");
@@ -1299,6 +1391,24 @@ mod tests {
                     "{s:?} {stop:?}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn every_program_end_round_trips() {
+        let mut ends = vec![
+            None,
+            Some(ProgramEnd::Completed),
+            Some(ProgramEnd::Window),
+            Some(ProgramEnd::Speed),
+            Some(ProgramEnd::Superseded),
+        ];
+        let mut reasons = FaultReason::ALL;
+        reasons[4] = FaultReason::SensorFault(0xA5);
+        ends.extend(reasons.map(|r| Some(ProgramEnd::Fault(r))));
+        for e in ends {
+            let w = encode_program_end(e) | 63 << 32;
+            assert_eq!(decode_program_end(w), e, "{e:?}");
         }
     }
 

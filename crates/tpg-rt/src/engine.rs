@@ -60,6 +60,7 @@
 //!
 //! [`ManualClock`]: super::clock::ManualClock
 
+use tpg_control::excite::{ProgramEnd, StartRefusal};
 use tpg_control::finger::{
     FaultReason, Finger, FingerFeedback, FingerOutput, FingerState, StopAction, SwapOutcome,
 };
@@ -195,6 +196,8 @@ pub struct Engine<L: Link + ?Sized, C: Clock> {
     segments: [Option<u32>; FINGERS],
     outputs: [Option<FingerOutput>; FINGERS],
     retunes: [(u64, u64); FINGERS],
+    /// The last `excite` request per finger (0: none) and how it ended (None: playing or none).
+    programs: [(u64, Option<ProgramEnd>); FINGERS],
     wake_max_ns: u64,
     exec_max_ns: u64,
     last_wake: Option<Wake>,
@@ -258,6 +261,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
             segments: [None; FINGERS],
             outputs: [None; FINGERS],
             retunes: [(0, 0); FINGERS],
+            programs: [(0, None); FINGERS],
             wake_max_ns: 0,
             exec_max_ns: 0,
             last_wake: None,
@@ -713,6 +717,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 | EngineCommand::SetReference { .. }
                 | EngineCommand::SetReferences { .. }
                 | EngineCommand::Hold { .. }
+                | EngineCommand::Excite { .. }
         );
         if (moves_or_refs || matches!(req.command, EngineCommand::Home { .. })) && self.estop {
             return self.reject(req, RejectReason::EStopLatched);
@@ -821,6 +826,35 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                     });
                 }
                 self.applied(id, name);
+            }
+            EngineCommand::Excite { finger, program } => {
+                let i = finger.index();
+                match self.fingers[i].start_program(program) {
+                    Ok((old_program, old_reference)) => {
+                        // A program it superseded ends under its own id.
+                        self.report_program_end(i);
+                        if let Some(p) = old_program {
+                            self.hand_back(Handback::Program(p));
+                        }
+                        self.segments[i] = None;
+                        self.retire(old_reference);
+                        self.programs[i] = (id, None);
+                        self.applied(id, name);
+                    }
+                    Err((program, refusal)) => {
+                        let reason = match refusal {
+                            StartRefusal::Faulted => RejectReason::FingerFaulted,
+                            StartRefusal::NoFeedback => RejectReason::NoFeedback,
+                            StartRefusal::OutsideWindow => RejectReason::OutsideWindow,
+                        };
+                        let req = EngineRequest {
+                            id,
+                            command: EngineCommand::Excite { finger, program },
+                            not_after_ns: None,
+                        };
+                        return self.reject(req, reason);
+                    }
+                }
             }
             EngineCommand::Retune { finger, controller } => {
                 let i = finger.index();
@@ -950,6 +984,21 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
         }
     }
 
+    /// Emits finger `i`'s program end, if one is pending, under its request id.
+    fn report_program_end(&mut self, i: usize) {
+        if let Some(end) = self.fingers[i].take_program_end() {
+            self.programs[i].1 = Some(end);
+            self.rt.emit(EngineEvent::ProgramEnded {
+                id: self.programs[i].0,
+                finger: FingerId::ALL[i],
+                cycle: self.cycle,
+                end,
+                segment: self.fingers[i].program_segment() as u32,
+                position_mm: self.fingers[i].position_mm(),
+            });
+        }
+    }
+
     /// Step 4.
     fn step_fingers(&mut self) {
         for i in 0..FINGERS {
@@ -1006,6 +1055,7 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                     }
                 }
             }
+            self.report_program_end(i);
             self.outputs[i] = Some(out);
         }
         if !self.first_feedback && self.fed.iter().all(|&f| f) {
@@ -1139,6 +1189,9 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
                 bound_reopens: s.bound_reopens,
                 homing: self.fingers[i].homing_status(),
                 homing_required: self.fingers[i].config().homing.required,
+                program_id: self.programs[i].0,
+                program_segment: self.fingers[i].program_segment() as u32,
+                program_end: self.programs[i].1,
             }
         });
         let status = EngineStatus {
