@@ -18,7 +18,7 @@ use tokio::sync::{mpsc, oneshot, watch};
 
 use super::api::{
     self, Ack, ApiError, Backend, Command, ErrorKind, FingerBoundCounts, FingerReport, LinkReport,
-    McuReport, RecordSummary, ReloadReport, RtReport, StatsReport, StatusReport,
+    McuReport, ProgramReport, RecordSummary, ReloadReport, RtReport, StatsReport, StatusReport,
 };
 use super::handles::{ServiceHandles, ServiceTask, ACK_TIMEOUT};
 use super::recording;
@@ -114,7 +114,11 @@ fn position_fingers(cmd: &Command) -> Option<[bool; api::FINGERS]> {
             finger: Some(i), ..
         }
         | Command::Trajectory { finger: i, .. } => std::array::from_fn(|k| k == *i),
-        Command::Estop | Command::Reset { .. } | Command::Home { .. } => return None,
+        // An open-loop program is guarded by its own window, not refused when not homed (the
+        // commissioning checks diagnose a finger whose homing failed with one).
+        Command::Excite { .. } | Command::Estop | Command::Reset { .. } | Command::Home { .. } => {
+            return None
+        }
     })
 }
 
@@ -193,6 +197,10 @@ impl DaemonBackend {
                     reference: trajectory.to_reference(here),
                 }
             }
+            Command::Excite { finger, program } => EngineCommand::Excite {
+                finger: finger_id(*finger)?,
+                program: Box::new(program.clone()),
+            },
             Command::Estop => EngineCommand::EStop,
             Command::Reset { finger } => EngineCommand::Reset {
                 target: Self::target(*finger)?,
@@ -247,6 +255,11 @@ impl Backend for DaemonBackend {
                     bound_reopens: f.bound_reopens,
                     homing: f.homing.name().to_string(),
                     homing_required: f.homing_required,
+                    program: (f.program_id != 0).then(|| ProgramReport {
+                        id: f.program_id,
+                        segment: f.program_segment,
+                        end: f.program_end.map(|e| e.name().to_string()),
+                    }),
                 }
             })
             .collect();
