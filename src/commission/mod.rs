@@ -32,6 +32,8 @@ use crate::finger::FingerConfig;
 /// Merging a config fragment into the running config file, the diff, the atomic write and the
 /// acknowledged reload.
 pub mod apply;
+/// The checks through a running daemon (`tpgctl check`).
+pub mod check_live;
 /// Sensor and valve checks: the pure analysis of the experiments.
 pub mod checks;
 /// The wizard's rig on a running daemon (the API socket).
