@@ -21,6 +21,8 @@ pub struct LiveRig {
     /// Longest wait for homing to end, s (the daemon's own `homing.timeout_ms` normally ends it
     /// first).
     pub home_timeout_s: f64,
+    /// The checks' settings (`tpgctl commission --supply-kpa`).
+    pub check_params: super::checks::CheckParams,
 }
 
 impl LiveRig {
@@ -34,6 +36,7 @@ impl LiveRig {
             socket: socket.to_path_buf(),
             rt,
             home_timeout_s: 120.0,
+            check_params: super::checks::CheckParams::default(),
         };
         rig.status()?;
         Ok(rig)
@@ -165,8 +168,8 @@ impl Rig for LiveRig {
         }
     }
 
-    fn check(&mut self, finger: usize) -> Result<FingerCheck, StepFailure> {
-        super::live_steps::check(self, finger)
+    fn check(&mut self, finger: usize, may_move: bool) -> Result<FingerCheck, StepFailure> {
+        super::live_steps::check(self, finger, may_move)
     }
 
     fn identify(&mut self, finger: usize, out: &Path) -> Result<String, StepFailure> {

@@ -138,7 +138,9 @@ pub trait Rig {
     /// holding; a one-line summary per finger.
     fn home(&mut self, fingers: &[usize]) -> Result<Vec<String>, StepFailure>;
     /// Runs the sensor and valve checks on `finger` (checks::run_finger_check on the daemon).
-    fn check(&mut self, finger: usize) -> Result<FingerCheck, StepFailure>;
+    /// With `may_move`, a finger without room for the drives is first moved to mid-stroke in
+    /// closed loop; without, the checks run where it stands (its valve sign may be wrong).
+    fn check(&mut self, finger: usize, may_move: bool) -> Result<FingerCheck, StepFailure>;
     /// Runs the identification experiment on `finger`, recording to `out`; a one-line summary.
     fn identify(&mut self, finger: usize, out: &Path) -> Result<String, StepFailure>;
     /// Clears `finger`'s latched fault (it then idles in its hold).
@@ -315,7 +317,10 @@ fn diagnose_homing(rig: &mut dyn Rig, ui: &mut dyn Ui, f: StepFailure) -> StepFa
             format!("{} (clearing the fault for the checks failed: {})", f.problem, e.problem),
         );
     }
-    match rig.check(i) {
+    // A finger that moved the wrong way may have its valve sign reversed: a closed loop would
+    // run it away, so the checks run where it stands.
+    let may_move = !f.problem.contains("homing_wrong_direction");
+    match rig.check(i, may_move) {
         Ok(c) if !c.passed() => {
             for l in c.to_string().lines() {
                 ui.say(&format!("[home] check: {l}"));
@@ -428,7 +433,7 @@ pub fn run(
     let mut check_results = Vec::new();
     for &i in &opts.fingers {
         let t0 = Instant::now();
-        let c = match rig.check(i) {
+        let c = match rig.check(i, true) {
             Ok(c) => c,
             Err(f) => return Err(fail(rig, ui, Step::Check, f)),
         };
@@ -734,8 +739,10 @@ mod tests {
             }
             Ok(fingers.iter().map(|i| format!("finger {i}: homed")).collect())
         }
-        fn check(&mut self, finger: usize) -> Result<FingerCheck, StepFailure> {
-            self.log.borrow_mut().push(format!("check {finger}"));
+        fn check(&mut self, finger: usize, may_move: bool) -> Result<FingerCheck, StepFailure> {
+            self.log
+                .borrow_mut()
+                .push(format!("check {finger}{}", if may_move { "" } else { " in place" }));
             self.failing(Step::Check, finger)?;
             Ok(check_of(finger, self.check_problem.clone()))
         }
@@ -966,6 +973,13 @@ mod tests {
         assert!(e.problem.contains("homing_timeout"), "{e}");
         assert!(e.problem.contains("the checks found: finger 1: no supply pressure"), "{e}");
         assert_eq!(*log.borrow(), ["home [1]", "reset 1", "check 1", "hold"]);
+        // A finger that moved the wrong way is checked where it stands (no closed loop).
+        let (_d, mut rig, lab, log, opts) = setup(
+            Some((Step::Home, 1, "homing faulted: homing_wrong_direction".into())),
+            None,
+        );
+        run(&opts, &mut rig, &lab, &mut Quiet(vec![], None)).unwrap_err();
+        assert_eq!(*log.borrow(), ["home [1]", "reset 1", "check 1 in place", "hold"]);
         // Checks that pass: the homing settings are named instead.
         let (_d, mut rig, lab, _log, opts) =
             setup(Some((Step::Home, 1, "homing faulted: homing_timeout".into())), None);

@@ -66,7 +66,7 @@ schema! {
     t_s,
     /// Finger index, 0..=2 (0 in a single-finger lab run).
     finger,
-    /// Finger state: 0 idle, 1 tracking, 2 fault, 3 open loop ([`state_code`]).
+    /// Finger state: 0 idle, 1 tracking, 2 fault, 3 open loop, 4 homing ([`state_code`]).
     state,
     /// Reference after the soft-limit clamp, mm (unknown when not tracking).
     reference_mm,
@@ -109,15 +109,15 @@ schema! {
     lost_samples,
 }
 
-/// A finger state as the `state` column's number: 0 idle, 1 tracking, 2 fault, 3 homing, 4 open
-/// loop (an `excite` program, docs/api.md).
+/// A finger state as the `state` column's number: 0 idle, 1 tracking, 2 fault, 3 open loop (an
+/// `excite` program, docs/api.md), 4 homing.
 pub fn state_code(s: FingerState) -> f64 {
     match s {
         FingerState::Idle => 0.0,
         FingerState::Tracking => 1.0,
         FingerState::Fault(_) => 2.0,
-        FingerState::Homing => 3.0,
-        FingerState::OpenLoop => 4.0,
+        FingerState::OpenLoop => 3.0,
+        FingerState::Homing => 4.0,
     }
 }
 
