@@ -36,6 +36,10 @@ pub mod apply;
 pub mod check_live;
 /// Sensor and valve checks: the pure analysis of the experiments.
 pub mod checks;
+/// `tpgctl commission` on a terminal.
+pub mod cli;
+/// The fitter and the tuner as the wizard's lab.
+pub mod lab;
 /// The wizard's rig on a running daemon (the API socket).
 pub mod live;
 mod live_steps;
