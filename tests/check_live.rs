@@ -16,7 +16,12 @@ use tpgd::config::DEFAULT_CONFIG_TOML;
 /// The default config with three simulated fingers starting mid-stroke, finger 0's sim tables
 /// given by `finger0` (TOML under `[[sim.fingers]]`), and finger 0 idling in `idle`.
 fn config(finger0: &str, idle: &str) -> String {
-    let text = edit_finger(DEFAULT_CONFIG_TOML, 0, "idle = \"hold\"", &format!("idle = \"{idle}\""));
+    let text = edit_finger(
+        DEFAULT_CONFIG_TOML,
+        0,
+        "idle = \"hold\"",
+        &format!("idle = \"{idle}\""),
+    );
     format!(
         "{text}\n[[sim.fingers]]\ninitial_position_mm = 37.5\n{finger0}\n\
          [[sim.fingers]]\ninitial_position_mm = 37.5\n\
@@ -71,15 +76,24 @@ fn each_wiring_fault_is_named_exits_1_and_the_finger_stays_put() {
         let took = t0.elapsed().as_secs_f64();
         let stdout = String::from_utf8_lossy(&out.stdout);
         let stderr = String::from_utf8_lossy(&out.stderr);
-        println!("{named}: exit {:?} in {took:.1} s\n{stdout}{stderr}", out.status.code());
+        println!(
+            "{named}: exit {:?} in {took:.1} s\n{stdout}{stderr}",
+            out.status.code()
+        );
         assert_eq!(out.status.code(), Some(1), "{named}\n{stdout}\n{stderr}");
         assert!(stderr.contains(named), "{named}\n{stdout}\n{stderr}");
         // Held: after the hold has taken over, the finger does not move.
         std::thread::sleep(Duration::from_secs(2));
         let spread = spread_mm(&d, 2.0);
         let s = d.status();
-        println!("{named}: afterwards {} spread {spread:.2} mm over 2 s", s["fingers"][0]);
-        assert!(spread <= 0.3, "{named}: moved {spread} mm after the check\n{s}");
+        println!(
+            "{named}: afterwards {} spread {spread:.2} mm over 2 s",
+            s["fingers"][0]
+        );
+        assert!(
+            spread <= 0.3,
+            "{named}: moved {spread} mm after the check\n{s}"
+        );
         assert_eq!(s["fingers"][0]["state"], "idle", "{s}");
         assert_eq!(s["fingers"][0]["stop_reaction"], "hold", "{s}");
     }
@@ -110,7 +124,10 @@ fn a_healthy_finger_passes_and_the_fragment_has_its_null() {
     let took = t0.elapsed().as_secs_f64();
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    println!("healthy: exit {:?} in {took:.1} s\n{stdout}{stderr}", out.status.code());
+    println!(
+        "healthy: exit {:?} in {took:.1} s\n{stdout}{stderr}",
+        out.status.code()
+    );
     assert_eq!(out.status.code(), Some(0), "{stdout}\n{stderr}");
     assert!(stdout.contains("finger 0: passed"), "{stdout}");
     let text = std::fs::read_to_string(&frag).unwrap();
@@ -119,7 +136,10 @@ fn a_healthy_finger_passes_and_the_fragment_has_its_null() {
     assert_eq!(fingers.len(), 3, "{text}");
     let null_v = fingers[0]["stop"]["null_v"].as_float().unwrap();
     let spool = 5.0 + offset;
-    println!("null {null_v:.3} V, spool centre {spool:.3} V, difference {:.3} V", null_v - spool);
+    println!(
+        "null {null_v:.3} V, spool centre {spool:.3} V, difference {:.3} V",
+        null_v - spool
+    );
     // The null sits on the retract side of the spool centre: the centre leakage and the area
     // difference creep the rod out there (crates/tpg-sim/tests/null_voltage.rs: 0.22 V on the
     // default plant); tests/checks_sim.rs holds it to 0.15 V of a 10 s-drift reference.

@@ -10,8 +10,8 @@ use std::convert::Infallible;
 
 use tpgd::calibration::CalibrationParams;
 use tpgd::commission::checks::{
-    drive_program, finish_program, run_finger_check, CheckParams, CheckRig, FingerCheck, FingerFacts, Motion, NullNext,
-    NullSearch, Played,
+    drive_program, finish_program, run_finger_check, CheckParams, CheckRig, FingerCheck,
+    FingerFacts, Motion, NullNext, NullSearch, Played,
 };
 use tpgd::control::record::SampleRecord;
 use tpgd::finger::StopAction;
@@ -62,7 +62,6 @@ impl SimRig {
         // The row of this period as the daemon records it: the setpoint the finger sent.
         SampleRecord::from_output(self.ticks, self.ticks as f64 * 1e-3, 0, &out)
     }
-
 }
 
 impl CheckRig for SimRig {
@@ -85,7 +84,10 @@ impl CheckRig for SimRig {
         let program = drive_program(v, max_s, window);
         program.validate().unwrap();
         if self.finger.start_program(Box::new(program)).is_err() {
-            return Ok(Played { rows: Vec::new(), end: None });
+            return Ok(Played {
+                rows: Vec::new(),
+                end: None,
+            });
         }
         // The park this supersedes ended: not this drive's end.
         self.finger.take_program_end();
@@ -116,7 +118,11 @@ impl CheckRig for SimRig {
     }
 
     fn finish(&mut self) -> Result<(), Infallible> {
-        if self.finger.start_program(Box::new(finish_program())).is_ok() {
+        if self
+            .finger
+            .start_program(Box::new(finish_program()))
+            .is_ok()
+        {
             // The park it supersedes ended; then the finish's own end.
             self.finger.take_program_end();
             while self.finger.take_program_end().is_none() {
@@ -177,29 +183,38 @@ fn plants() -> Vec<(&'static str, PlantParams)> {
         ("default", base.clone()),
         ("supply 450", with(&|p| p.gas.supply_gauge_kpa = 450.0)),
         ("supply 700", with(&|p| p.gas.supply_gauge_kpa = 700.0)),
-        ("friction x0.5", with(&|p| {
-            p.piston.static_friction_n *= 0.5;
-            p.piston.coulomb_friction_n *= 0.5;
-            p.piston.viscous_n_s_m *= 0.5;
-        })),
-        ("friction x2", with(&|p| {
-            p.piston.static_friction_n *= 2.0;
-            p.piston.coulomb_friction_n *= 2.0;
-            p.piston.viscous_n_s_m *= 2.0;
-        })),
+        (
+            "friction x0.5",
+            with(&|p| {
+                p.piston.static_friction_n *= 0.5;
+                p.piston.coulomb_friction_n *= 0.5;
+                p.piston.viscous_n_s_m *= 0.5;
+            }),
+        ),
+        (
+            "friction x2",
+            with(&|p| {
+                p.piston.static_friction_n *= 2.0;
+                p.piston.coulomb_friction_n *= 2.0;
+                p.piston.viscous_n_s_m *= 2.0;
+            }),
+        ),
         ("mass x2", with(&|p| p.piston.moving_mass_kg *= 2.0)),
         ("load +40 N", with(&|p| p.load.external_push_n = 40.0)),
         ("load -40 N", with(&|p| p.load.external_push_n = -40.0)),
         ("null +0.3 V", with(&|p| p.valve.null_offset_v = 0.3)),
         ("null -0.3 V", with(&|p| p.valve.null_offset_v = -0.3)),
-        ("450 kPa, friction x2, load +40 N, null -0.3 V", with(&|p| {
-            p.gas.supply_gauge_kpa = 450.0;
-            p.piston.static_friction_n *= 2.0;
-            p.piston.coulomb_friction_n *= 2.0;
-            p.piston.viscous_n_s_m *= 2.0;
-            p.load.external_push_n = 40.0;
-            p.valve.null_offset_v = -0.3;
-        })),
+        (
+            "450 kPa, friction x2, load +40 N, null -0.3 V",
+            with(&|p| {
+                p.gas.supply_gauge_kpa = 450.0;
+                p.piston.static_friction_n *= 2.0;
+                p.piston.coulomb_friction_n *= 2.0;
+                p.piston.viscous_n_s_m *= 2.0;
+                p.load.external_push_n = 40.0;
+                p.valve.null_offset_v = -0.3;
+            }),
+        ),
     ]
 }
 
@@ -258,7 +273,11 @@ fn each_fault_is_named_and_a_healthy_finger_passes_on_plants_far_from_the_defaul
             let s = r.drives.as_ref().and_then(|d| d.signs);
             println!(
                 "{name:>45} {fault:?}: {got:?} forces {:?} ({:.1} s)",
-                s.map(|s| (s.as_wired_kpa.round(), s.swapped_kpa.round(), s.friction2_kpa.round())),
+                s.map(|s| (
+                    s.as_wired_kpa.round(),
+                    s.swapped_kpa.round(),
+                    s.friction2_kpa.round()
+                )),
                 r.elapsed_s
             );
             if got != expect(fault) {
@@ -315,7 +334,10 @@ fn the_bisection_halves_towards_the_sign_change_and_splits_a_still_band() {
         }
     };
     assert_eq!(probes[..2], [4.3, 5.7], "the ends first");
-    assert!((n.band_lo_v - 4.80).abs() < 0.005 && (n.band_hi_v - 4.86).abs() < 0.005, "{n:?}");
+    assert!(
+        (n.band_lo_v - 4.80).abs() < 0.005 && (n.band_hi_v - 4.86).abs() < 0.005,
+        "{n:?}"
+    );
     assert!((n.null_v - 4.83).abs() < 0.005, "{n:?}");
     // Without a still band it converges on the sign change.
     let mut s = NullSearch::new(5.0, 0.7, 0.005, 40).with_ends(Motion::Down, Motion::Up);

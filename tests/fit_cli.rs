@@ -70,7 +70,10 @@ fn fit_writes_a_plant_that_loads_and_a_plot() {
     ]);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}\n{stderr}");
-    assert!(stdout.contains("replay RMS") && stdout.contains("gas.supply_gauge_kpa"), "{stdout}");
+    assert!(
+        stdout.contains("replay RMS") && stdout.contains("gas.supply_gauge_kpa"),
+        "{stdout}"
+    );
     let fitted = FittedPlant::load(&out_toml).unwrap();
     assert_eq!(fitted.fit.finger, 1, "the record's only finger");
     assert!(fitted.fit.rms_position_mm.is_finite());
@@ -112,7 +115,11 @@ fn errors_name_the_file_the_finger_and_the_column() {
     );
     // Two fingers and no --finger.
     let mut two = rows[..2000].to_vec();
-    two.extend(rows[..2000].iter().map(|r| SampleRecord { finger: 1.0, ..*r }));
+    two.extend(
+        rows[..2000]
+            .iter()
+            .map(|r| SampleRecord { finger: 1.0, ..*r }),
+    );
     write(&record, &two);
     let (out, e) = run(&[
         "--record".as_ref(),
@@ -135,7 +142,10 @@ fn errors_name_the_file_the_finger_and_the_column() {
         out_toml.as_os_str(),
     ]);
     assert!(!out.status.success());
-    assert!(e.contains("finger 0") && e.contains("\"pa_kpa\" is missing"), "{e}");
+    assert!(
+        e.contains("finger 0") && e.contains("\"pa_kpa\" is missing"),
+        "{e}"
+    );
     // A cell that is not a number: the reader names line and column.
     std::fs::write(&record, "t_s,finger,valve_v\n0,0,x\n").unwrap();
     let (out, e) = run(&[

@@ -403,8 +403,8 @@ fn main() -> anyhow::Result<()> {
                 ..FitOptions::default()
             };
             let plot_path = plot.unwrap_or_else(|| out.with_extension("png"));
-            let report = fit::fit_cli(&record, &out, Some(&plot_path), &options)
-                .context("tpg-sim fit")?;
+            let report =
+                fit::fit_cli(&record, &out, Some(&plot_path), &options).context("tpg-sim fit")?;
             println!("{}", report.table());
             println!("wrote {} and {}", out.display(), plot_path.display());
         }

@@ -170,6 +170,27 @@ enum Cmd {
         #[command(flatten)]
         json: JsonFlag,
     },
+    /// Commission the gripper (docs/commissioning.md): home, check, identify, fit, tune, then show
+    /// the proposed config change and the predicted step and sine response; apply it (write the
+    /// config file, reload, check the acknowledgement) only with --apply or "y" at the prompt.
+    /// Stops at the first step that fails, naming it, with the fingers held.
+    Commission {
+        /// Only this finger (default: all three, one after another).
+        #[arg(long, short)]
+        finger: Option<usize>,
+        /// Apply the proposal without asking.
+        #[arg(long)]
+        apply: bool,
+        /// The config file to change (default: the one the daemon runs, status.config_file).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Where the run's files go (new or empty; default commission-<unix time>).
+        #[arg(long)]
+        dir: Option<PathBuf>,
+        /// The tuner's search: "small" (minutes per finger) or "rig" (the better part of an hour).
+        #[arg(long, value_enum, default_value = "small")]
+        budget: BudgetArg,
+    },
     /// Play an open-loop valve program on one finger and wait for its end (docs/api.md
     /// "Open-loop valve programs").
     Excite {
@@ -236,6 +257,13 @@ enum Cmd {
         #[arg(long)]
         force: bool,
     },
+}
+
+/// `tpgctl commission --budget`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy)]
+enum BudgetArg {
+    Small,
+    Rig,
 }
 
 #[derive(Subcommand, Debug)]
@@ -380,10 +408,46 @@ fn run(cli: Cli) -> Result<(), Failure> {
     } = &cli.cmd
     {
         check_finger(*finger)?;
-        return check(&socket, *finger, *supply_kpa, config, out.as_deref(), *force, json.json);
+        return check(
+            &socket,
+            *finger,
+            *supply_kpa,
+            config,
+            out.as_deref(),
+            *force,
+            json.json,
+        );
     }
     if let Cmd::Identify { .. } = &cli.cmd {
         return identify(&socket, &cli.cmd);
+    }
+    if let Cmd::Commission {
+        finger,
+        apply,
+        config,
+        dir,
+        budget,
+    } = &cli.cmd
+    {
+        check_finger(*finger)?;
+        let args = tpgd::commission::cli::CommissionArgs {
+            socket: socket.clone(),
+            finger: *finger,
+            apply: *apply,
+            config: config.clone(),
+            dir: dir.clone(),
+            budget: match budget {
+                BudgetArg::Small => tpgd::commission::lab::LabBudget::Small,
+                BudgetArg::Rig => tpgd::commission::lab::LabBudget::Rig,
+            },
+        };
+        return match tpgd::commission::cli::run(&args, |l| outln!("{l}")) {
+            Ok(_) => Ok(()),
+            Err(tpgd::commission::cli::CliError::Unreachable(e)) => {
+                Err(Failure::Unreachable(anyhow::anyhow!("{e}")))
+            }
+            Err(e) => Err(Failure::Other(anyhow::anyhow!("{e}"))),
+        };
     }
     if let Cmd::Excite {
         finger,
@@ -434,7 +498,11 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Cmd::Reload(j) => (Request::Reload {}, j.json),
         Cmd::Stats { json, .. } => (Request::Stats {}, json.json),
         Cmd::Record { seconds, .. } => (Request::Record { seconds: *seconds }, false),
-        Cmd::Plot { .. } | Cmd::Check { .. } | Cmd::Identify { .. } | Cmd::Excite { .. } => {
+        Cmd::Plot { .. }
+        | Cmd::Check { .. }
+        | Cmd::Identify { .. }
+        | Cmd::Excite { .. }
+        | Cmd::Commission { .. } => {
             unreachable!("handled above")
         }
     };
@@ -487,9 +555,12 @@ fn run(cli: Cli) -> Result<(), Failure> {
         (Ok(()), Some(why)) => Err(Failure::Other(anyhow::anyhow!("{why}"))),
         (Ok(()), None) => Ok(()),
     };
-    if let (Cmd::Home {
-        finger, timeout_s, ..
-    }, Reply::Ack(a)) = (&cli.cmd, &reply)
+    if let (
+        Cmd::Home {
+            finger, timeout_s, ..
+        },
+        Reply::Ack(a),
+    ) = (&cli.cmd, &reply)
     {
         if !json {
             outln!("home: started at cycle {}", a.cycle);

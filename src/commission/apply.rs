@@ -64,13 +64,17 @@ pub enum ApplyError {
         message: String,
     },
     /// The file's `finger` key is not an array of three tables.
-    #[error("{path}: `finger` is not an array of [[finger]] tables (the daemon needs exactly three)")]
+    #[error(
+        "{path}: `finger` is not an array of [[finger]] tables (the daemon needs exactly three)"
+    )]
     NoFingerTables {
         /// The file.
         path: PathBuf,
     },
     /// The merged file fails the daemon's checks; nothing was written.
-    #[error("the config with the fragment merged in would be refused by tpgd, nothing written: {0}")]
+    #[error(
+        "the config with the fragment merged in would be refused by tpgd, nothing written: {0}"
+    )]
     Merged(crate::config::ConfigError),
     /// The file is a symbolic link: the wizard edits only the real file.
     #[error("{path}: is a symbolic link; not followed and not replaced (give the real path with --config)")]
@@ -135,12 +139,12 @@ pub struct Fragment {
 impl Fragment {
     /// Parses a fragment (module doc); `origin` names it in messages.
     pub fn parse(text: &str, origin: &str) -> Result<Self, ApplyError> {
-        let doc: DocumentMut = text.parse().map_err(|e: toml_edit::TomlError| {
-            ApplyError::FragmentSyntax {
-                origin: origin.to_string(),
-                message: e.to_string().trim_end().to_string(),
-            }
-        })?;
+        let doc: DocumentMut =
+            text.parse()
+                .map_err(|e: toml_edit::TomlError| ApplyError::FragmentSyntax {
+                    origin: origin.to_string(),
+                    message: e.to_string().trim_end().to_string(),
+                })?;
         let shape = |message: String| ApplyError::FragmentShape {
             origin: origin.to_string(),
             message,
@@ -320,12 +324,12 @@ fn merge_table(dst: &mut dyn TableLike, src: &dyn TableLike) {
 
 /// The file's text with the fragment merged in (module doc, step 1), not yet checked.
 pub fn merge_text(path: &Path, text: &str, fragment: &Fragment) -> Result<String, ApplyError> {
-    let mut doc: DocumentMut = text.parse().map_err(|e: toml_edit::TomlError| {
-        ApplyError::ConfigSyntax {
-            path: path.to_path_buf(),
-            message: e.to_string().trim_end().to_string(),
-        }
-    })?;
+    let mut doc: DocumentMut =
+        text.parse()
+            .map_err(|e: toml_edit::TomlError| ApplyError::ConfigSyntax {
+                path: path.to_path_buf(),
+                message: e.to_string().trim_end().to_string(),
+            })?;
     let Some(Item::ArrayOfTables(aot)) = doc.get_mut("finger") else {
         return Err(ApplyError::NoFingerTables {
             path: path.to_path_buf(),
@@ -368,7 +372,11 @@ impl Proposal {
     }
 
     /// As [`Proposal::new`] on text already read from `path`.
-    pub fn from_text(path: &Path, old_text: String, fragment: &Fragment) -> Result<Self, ApplyError> {
+    pub fn from_text(
+        path: &Path,
+        old_text: String,
+        fragment: &Fragment,
+    ) -> Result<Self, ApplyError> {
         let origin = path.display().to_string();
         let old = Config::load_str(&old_text, &origin)?;
         let new_text = merge_text(path, &old_text, fragment)?;
@@ -435,7 +443,10 @@ impl Proposal {
             }
         };
         if !report.applied {
-            let why = report.error.clone().unwrap_or_else(|| "no reason given".into());
+            let why = report
+                .error
+                .clone()
+                .unwrap_or_else(|| "no reason given".into());
             let restored = restore(&why);
             return Err(ApplyError::ReloadRefused { why, restored });
         }
@@ -535,13 +546,11 @@ pub fn write_config(path: &Path, text: &str, expected: &str) -> Result<(), Apply
     file.sync_all().map_err(io("writing"))?;
     // Again, just before the rename: a link may have been planted meanwhile.
     check()?;
-    tmp.persist(path)
-        .map(drop)
-        .map_err(|e| ApplyError::Io {
-            path: path.to_path_buf(),
-            what: "renaming the new file into place",
-            source: e.error,
-        })?;
+    tmp.persist(path).map(drop).map_err(|e| ApplyError::Io {
+        path: path.to_path_buf(),
+        what: "renaming the new file into place",
+        source: e.error,
+    })?;
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }
@@ -623,19 +632,25 @@ null_v = 4.8
         assert_eq!(comments(&p.old_text), comments(&p.new_text));
         let c = &p.config;
         let d = Config::load_str(DEFAULT_CONFIG_TOML, "d").unwrap();
-                assert_eq!(c.finger[1].controller.fopid.kp, 0.5);
+        assert_eq!(c.finger[1].controller.fopid.kp, 0.5);
         assert_eq!(c.finger[1].controller.fopid.ki, 3.25);
         assert_eq!(c.finger[1].controller.ac_ppf.rho_inf_mm, 3.0);
         assert_eq!(c.finger[1].stop.null_v, Some(4.8));
         // Fingers 0 and 2 and every other key of finger 1 as before.
         assert_eq!(c.finger[0], d.finger[0]);
         assert_eq!(c.finger[2], d.finger[2]);
-        assert_eq!(c.finger[1].controller.fopid.kd, d.finger[1].controller.fopid.kd);
+        assert_eq!(
+            c.finger[1].controller.fopid.kd,
+            d.finger[1].controller.fopid.kd
+        );
         assert_eq!(c.rt, d.rt);
         // The live retune of finger 1, bumpless (gains and envelope only); null_v needs a
         // restart.
         assert_eq!(p.retunes(), vec![(1, "bumpless")]);
-        assert_eq!(p.diff.needs_restart, vec!["finger[1].stop.null_v".to_string()]);
+        assert_eq!(
+            p.diff.needs_restart,
+            vec!["finger[1].stop.null_v".to_string()]
+        );
     }
 
     #[test]
@@ -646,7 +661,10 @@ null_v = 4.8
         let p = Proposal::new(&path, &f).unwrap();
         let d = p.diff_text();
         let name = path.display().to_string();
-        assert!(d.starts_with(&format!("--- {name}\n+++ {name} (proposed)\n")), "{d}");
+        assert!(
+            d.starts_with(&format!("--- {name}\n+++ {name} (proposed)\n")),
+            "{d}"
+        );
         let minus: Vec<&str> = d
             .lines()
             .filter(|l| l.starts_with('-') && !l.starts_with("---"))
@@ -657,12 +675,21 @@ null_v = 4.8
             .collect();
         assert_eq!(
             minus,
-            vec!["-kp = 0.001", "-ki = 7.577496769438039", "-rho_inf_mm = 4.0"],
+            vec![
+                "-kp = 0.001",
+                "-ki = 7.577496769438039",
+                "-rho_inf_mm = 4.0"
+            ],
             "{d}"
         );
         assert_eq!(
             plus,
-            vec!["+null_v = 4.8", "+kp = 0.5", "+ki = 3.25", "+rho_inf_mm = 3.0"],
+            vec![
+                "+null_v = 4.8",
+                "+kp = 0.5",
+                "+ki = 3.25",
+                "+rho_inf_mm = 3.0"
+            ],
             "{d}"
         );
         // Context: the comment above kp is shown.
@@ -687,8 +714,16 @@ null_v = 4.8
         .unwrap();
         let p = Proposal::new(&path, &f).unwrap();
         let fo = &p.config.finger[0].controller.fopid;
-        assert!(format!("{:?}", fo.method).contains("Oustaloup"), "{:?}", fo.method);
-        assert!(format!("{:?}", fo.anti_windup).contains("0.05"), "{:?}", fo.anti_windup);
+        assert!(
+            format!("{:?}", fo.method).contains("Oustaloup"),
+            "{:?}",
+            fo.method
+        );
+        assert!(
+            format!("{:?}", fo.anti_windup).contains("0.05"),
+            "{:?}",
+            fo.anti_windup
+        );
         assert_eq!(p.retunes(), vec![(0, "restart")]);
 
         // A file without the tables: they are created.
@@ -706,19 +741,22 @@ null_v = 4.8
         assert!(e.to_string().contains("frag.toml: `rt`"), "{e}");
         let e = Fragment::parse("finger = 3\n", "frag.toml").unwrap_err();
         assert!(e.to_string().contains("`finger`"), "{e}");
-        let e = Fragment::parse("[[finger]]\n[[finger]]\n[[finger]]\n[[finger]]\n", "f")
-            .unwrap_err();
+        let e =
+            Fragment::parse("[[finger]]\n[[finger]]\n[[finger]]\n[[finger]]\n", "f").unwrap_err();
         assert!(e.to_string().contains("4 [[finger]] tables"), "{e}");
         let e = Fragment::parse("[[finger]\n", "f").unwrap_err();
         assert!(matches!(e, ApplyError::FragmentSyntax { .. }), "{e}");
         // A value the daemon refuses: named with its key path, nothing written.
         let dir = tempfile::tempdir().unwrap();
         let path = file(dir.path(), DEFAULT_CONFIG_TOML);
-        let f = Fragment::parse("[[finger]]\n[finger.controller.fopid]\nlambda = 9.0\n", "f")
-            .unwrap();
+        let f =
+            Fragment::parse("[[finger]]\n[finger.controller.fopid]\nlambda = 9.0\n", "f").unwrap();
         let e = Proposal::new(&path, &f).unwrap_err();
         assert!(matches!(e, ApplyError::Merged(_)), "{e}");
-        assert!(e.to_string().contains("finger[0].controller.fopid.lambda"), "{e}");
+        assert!(
+            e.to_string().contains("finger[0].controller.fopid.lambda"),
+            "{e}"
+        );
         assert_eq!(std::fs::read_to_string(&path).unwrap(), DEFAULT_CONFIG_TOML);
     }
 
@@ -743,13 +781,17 @@ null_v = 4.8
         // A daemon whose finger 1 kept the old controller: not acknowledged, named.
         let p2 = Proposal::new(
             &path,
-            &Fragment::parse("[[finger]]\n[[finger]]\n[finger.controller.fopid]\nkp = 0.7\n", "f")
-                .unwrap(),
+            &Fragment::parse(
+                "[[finger]]\n[[finger]]\n[finger.controller.fopid]\nkp = 0.7\n",
+                "f",
+            )
+            .unwrap(),
         )
         .unwrap();
         let e = p2.apply(&mut fake).unwrap_err();
         assert!(
-            e.to_string().contains("finger 1 still runs its previous controller"),
+            e.to_string()
+                .contains("finger 1 still runs its previous controller"),
             "{e}"
         );
     }
@@ -760,7 +802,10 @@ null_v = 4.8
         let path = file(dir.path(), DEFAULT_CONFIG_TOML);
         let p = Proposal::new(&path, &Fragment::parse(FRAGMENT, "f").unwrap()).unwrap();
         let mut fake = Fake {
-            report: Ok(report(false, Some("finger[1].controller.fopid.kp = 0.5: nope"))),
+            report: Ok(report(
+                false,
+                Some("finger[1].controller.fopid.kp = 0.5: nope"),
+            )),
             running: vec![None; 3],
             reloads: 0,
             seen_text: None,
@@ -769,7 +814,10 @@ null_v = 4.8
         let e = p.apply(&mut fake).unwrap_err();
         assert!(matches!(e, ApplyError::ReloadRefused { .. }), "{e}");
         let msg = e.to_string();
-        assert!(msg.contains("finger[1].controller.fopid.kp = 0.5: nope"), "{msg}");
+        assert!(
+            msg.contains("finger[1].controller.fopid.kp = 0.5: nope"),
+            "{msg}"
+        );
         assert!(msg.contains("previous"), "{msg}");
         assert_eq!(fake.seen_text.as_deref(), Some(p.new_text.as_str()));
         assert_eq!(std::fs::read_to_string(&path).unwrap(), DEFAULT_CONFIG_TOML);
@@ -807,7 +855,10 @@ null_v = 4.8
         assert!(e.to_string().contains("symbolic link"), "{e}");
         assert_eq!(fake.reloads, 0);
         assert_eq!(std::fs::read_to_string(&real).unwrap(), DEFAULT_CONFIG_TOML);
-        assert!(std::fs::symlink_metadata(&link).unwrap().file_type().is_symlink());
+        assert!(std::fs::symlink_metadata(&link)
+            .unwrap()
+            .file_type()
+            .is_symlink());
 
         // Edited by someone after the proposal: refused, their edit kept.
         let p = Proposal::new(&real, &Fragment::parse(FRAGMENT, "f").unwrap()).unwrap();

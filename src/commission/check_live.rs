@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use crate::commission::checks::{
-    drive_program, finish_program, run_finger_check, CheckParams, CheckRig, CheckRunError, FingerCheck,
-    FingerFacts, Played, CENTRE_V,
+    drive_program, finish_program, run_finger_check, CheckParams, CheckRig, CheckRunError,
+    FingerCheck, FingerFacts, Played, CENTRE_V,
 };
 use crate::config::Config;
 use crate::control::excite::ValveProgram;
@@ -173,9 +173,7 @@ impl LiveRig {
                 break;
             }
         }
-        let (reply, text) = record
-            .await
-            .map_err(|e| LiveError::Record(e.to_string()))?;
+        let (reply, text) = record.await.map_err(|e| LiveError::Record(e.to_string()))?;
         match reply? {
             Reply::Record(_) => {}
             Reply::Error(e) => {

@@ -876,8 +876,16 @@ impl fmt::Display for FingerCheck {
                     "finger {i}: valve: a setpoint {} 5 V extends; sensors: A = {}; encoder: {}; \
                      friction-averaged force {:.0} kPa (swapped {:.0}), 2·friction {:.0} kPa",
                     if s.wiring > 0 { "above" } else { "below" },
-                    if s.sensors > 0 { "cap side" } else { "rod side" },
-                    if s.encoder > 0 { "counts up extending" } else { "counts down extending" },
+                    if s.sensors > 0 {
+                        "cap side"
+                    } else {
+                        "rod side"
+                    },
+                    if s.encoder > 0 {
+                        "counts up extending"
+                    } else {
+                        "counts down extending"
+                    },
                     s.as_wired_kpa,
                     s.swapped_kpa,
                     s.friction2_kpa
@@ -894,10 +902,16 @@ impl fmt::Display for FingerCheck {
         for (name, c) in [("A", &self.pressure_a), ("B", &self.pressure_b)] {
             if let Some(c) = c {
                 if let (Some(z), Some(k)) = (c.zero_v, c.vented_kpa) {
-                    writeln!(f, "finger {i}: sensor {name}: vented reads {k:.1} kPa → zero_v {z:.4} V")?;
+                    writeln!(
+                        f,
+                        "finger {i}: sensor {name}: vented reads {k:.1} kPa → zero_v {z:.4} V"
+                    )?;
                 }
                 if let (Some(s), Some(k)) = (c.kpa_per_v, c.supply_reading_kpa) {
-                    writeln!(f, "finger {i}: sensor {name}: supply reads {k:.1} kPa → kpa_per_v {s:.2}")?;
+                    writeln!(
+                        f,
+                        "finger {i}: sensor {name}: supply reads {k:.1} kPa → kpa_per_v {s:.2}"
+                    )?;
                 }
             }
         }
@@ -1205,7 +1219,9 @@ pub fn run_finger_check<R: CheckRig>(
         notes: Vec::new(),
         elapsed_s: 0.0,
     };
-    let x0 = rig.position_mm(0.0).map_err(rig_err("reading the position"))?;
+    let x0 = rig
+        .position_mm(0.0)
+        .map_err(rig_err("reading the position"))?;
     // The sign drives need room either side of the start (they swing about ±window_half_mm).
     let room = 0.5 * p.window_half_mm;
     if !(x0 >= smin + room && x0 <= smax - room) {
@@ -1283,12 +1299,21 @@ pub fn run_finger_check<R: CheckRig>(
     loop {
         match search.next() {
             NullNext::Probe(v) => {
-                let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
+                let x = rig
+                    .position_mm(SETTLE_S)
+                    .map_err(rig_err("reading the position"))?;
                 if (x - centre).abs() > 2.0 * p.probe_window_mm {
-                    rig.drive(towards(x, centre), p.drive_s, (x - centre).abs(), (smin, smax))
-                        .map_err(rig_err("re-centring"))?;
+                    rig.drive(
+                        towards(x, centre),
+                        p.drive_s,
+                        (x - centre).abs(),
+                        (smin, smax),
+                    )
+                    .map_err(rig_err("re-centring"))?;
                 }
-                let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
+                let x = rig
+                    .position_mm(SETTLE_S)
+                    .map_err(rig_err("reading the position"))?;
                 let played = rig
                     .drive(v, p.probe_s, p.probe_window_mm, window(x, smin, smax))
                     .map_err(rig_err("a null probe"))?;
@@ -1314,7 +1339,9 @@ pub fn run_finger_check<R: CheckRig>(
 
     // Zero and scale: pressed into the retracted stop, the rod side at supply, the cap side
     // vented. Reachable only when the stop reads at or above soft_min_mm (a homed finger).
-    let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
+    let x = rig
+        .position_mm(SETTLE_S)
+        .map_err(rig_err("reading the position"))?;
     let retract_v = CENTRE_V - f64::from(signs.wiring) * STOP_PRESS_V;
     let pressed = rig
         .drive(
@@ -1344,10 +1371,17 @@ pub fn run_finger_check<R: CheckRig>(
         ));
     }
     // Back off the stop into the hold, to where the check started.
-    let x = rig.position_mm(SETTLE_S).map_err(rig_err("reading the position"))?;
+    let x = rig
+        .position_mm(SETTLE_S)
+        .map_err(rig_err("reading the position"))?;
     if x >= facts.soft_min_mm && x < centre {
-        rig.drive(towards(x, centre), p.drive_s, centre - x, (smin.min(x), smax))
-            .map_err(rig_err("backing off the stop"))?;
+        rig.drive(
+            towards(x, centre),
+            p.drive_s,
+            centre - x,
+            (smin.min(x), smax),
+        )
+        .map_err(rig_err("backing off the stop"))?;
     }
     rig.finish().map_err(rig_err("ending the check"))?;
     out.elapsed_s = rig.now_s() - t0;

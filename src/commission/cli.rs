@@ -69,8 +69,7 @@ impl<F: FnMut(&str)> Ui for TermUi<F> {
 
 /// Runs the wizard (module doc); `out` gets every line it says.
 pub fn run(args: &CommissionArgs, out: impl FnMut(&str)) -> Result<Report, CliError> {
-    let mut rig =
-        LiveRig::connect(&args.socket).map_err(|f| CliError::Unreachable(f.problem))?;
+    let mut rig = LiveRig::connect(&args.socket).map_err(|f| CliError::Unreachable(f.problem))?;
     let dir = args.dir.clone().unwrap_or_else(|| {
         let t = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)

@@ -202,7 +202,11 @@ impl Rig for LiveRig {
                         position_mm: x,
                     }) {
                         Ok(_) => format!("{}: told to hold there", finger_line(f)),
-                        Err(e) => format!("{}: could not be told to hold: {}", finger_line(f), e.problem),
+                        Err(e) => format!(
+                            "{}: could not be told to hold: {}",
+                            finger_line(f),
+                            e.problem
+                        ),
                     }
                 }
                 _ => finger_line(f),
@@ -217,7 +221,10 @@ impl Rig for LiveRig {
 
 impl Reloader for LiveRig {
     fn reload(&mut self) -> Result<ReloadReport, String> {
-        match self.rt.block_on(api::call(&self.socket, &Request::Reload {})) {
+        match self
+            .rt
+            .block_on(api::call(&self.socket, &Request::Reload {}))
+        {
             Ok(Reply::Reload(r)) => Ok(r),
             Ok(Reply::Error(e)) => Err(format!("reload refused: {e}")),
             Ok(other) => Err(format!("unexpected reply to reload: {other:?}")),

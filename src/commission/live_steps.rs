@@ -30,7 +30,9 @@ pub(super) fn check(
         .map_err(|e| StepFailure::gripper(format!("the daemon's config: {e}")))?;
     let lim = &config.finger[finger].limits;
     let room = room_mm(&rig.check_params);
-    let x = rig.status()?.fingers[finger].position_mm.unwrap_or(f64::NAN);
+    let x = rig.status()?.fingers[finger]
+        .position_mm
+        .unwrap_or(f64::NAN);
     if may_move && !(x >= lim.soft_min_mm + room && x <= lim.soft_max_mm - room) {
         let mid = 0.5 * (lim.soft_min_mm + lim.soft_max_mm);
         // Refused (not homed with homing.required, a fault): the checks say why they cannot run.
@@ -52,13 +54,45 @@ pub(super) fn check(
             }
         }
     }
-    let mut results = check_live::check_fingers(rig.socket(), &config, &[finger], &rig.check_params)
-        .map_err(|e| StepFailure::finger(finger, e.to_string()))?;
+    let mut results =
+        check_live::check_fingers(rig.socket(), &config, &[finger], &rig.check_params)
+            .map_err(|e| StepFailure::finger(finger, e.to_string()))?;
     results
         .pop()
         .ok_or_else(|| StepFailure::finger(finger, "the checks returned no result"))
 }
 
-pub(super) fn identify(_rig: &mut LiveRig, finger: usize, _out: &Path) -> Result<String, StepFailure> {
-    Err(StepFailure::finger(finger, "WIP"))
+/// The identification experiment on `finger` ([`crate::identify::run`], `tpgctl identify` with
+/// its defaults), recorded to `out` (and its `.json` sidecar).
+pub(super) fn identify(
+    rig: &mut LiveRig,
+    finger: usize,
+    out: &Path,
+) -> Result<String, StepFailure> {
+    let opts = crate::identify::IdentifyOptions {
+        finger,
+        ..Default::default()
+    };
+    opts.validate()
+        .map_err(|e| StepFailure::finger(finger, e.to_string()))?;
+    let file = crate::service::outfile::OutputFile::create(out, false)
+        .map_err(|e| StepFailure::finger(finger, e.to_string()))?;
+    let socket = rig.socket().to_path_buf();
+    let mut progress = |_: &str| {};
+    let sum = rig
+        .runtime()
+        .block_on(crate::identify::run(
+            &socket,
+            &opts,
+            file,
+            out,
+            &mut progress,
+        ))
+        .map_err(|e| StepFailure::finger(finger, e.to_string()))?;
+    Ok(format!(
+        "{} rows over {:.1} s of experiment to {}",
+        sum.rows,
+        sum.experiment_s,
+        out.display()
+    ))
 }

@@ -318,7 +318,10 @@ fn diagnose_homing(rig: &mut dyn Rig, ui: &mut dyn Ui, f: StepFailure) -> StepFa
     if let Err(e) = rig.clear_fault(i) {
         return StepFailure::finger(
             i,
-            format!("{} (clearing the fault for the checks failed: {})", f.problem, e.problem),
+            format!(
+                "{} (clearing the fault for the checks failed: {})",
+                f.problem, e.problem
+            ),
         );
     }
     // A finger that moved the wrong way may have its valve sign reversed: a closed loop would
@@ -512,14 +515,8 @@ pub fn run(
     for (i, t) in &tunes {
         pieces.push((format!("the tuner (finger {i})"), t.fragment.clone()));
     }
-    let mut fragment = Fragment::from_tables(Vec::new()).map_err(|e| {
-        fail(
-            rig,
-            ui,
-            Step::Propose,
-            StepFailure::gripper(e.to_string()),
-        )
-    })?;
+    let mut fragment = Fragment::from_tables(Vec::new())
+        .map_err(|e| fail(rig, ui, Step::Propose, StepFailure::gripper(e.to_string())))?;
     for (origin, text) in &pieces {
         match Fragment::parse(text, origin) {
             Ok(f) => fragment = fragment.merged_with(&f),
@@ -652,7 +649,10 @@ pub fn run(
         applied,
         timings,
     };
-    ui.say(&format!("commissioning took {:.1} s in all", report.total_s()));
+    ui.say(&format!(
+        "commissioning took {:.1} s in all",
+        report.total_s()
+    ));
     Ok(report)
 }
 
@@ -741,12 +741,16 @@ mod tests {
             for &i in fingers {
                 self.failing(Step::Home, i)?;
             }
-            Ok(fingers.iter().map(|i| format!("finger {i}: homed")).collect())
+            Ok(fingers
+                .iter()
+                .map(|i| format!("finger {i}: homed"))
+                .collect())
         }
         fn check(&mut self, finger: usize, may_move: bool) -> Result<FingerCheck, StepFailure> {
-            self.log
-                .borrow_mut()
-                .push(format!("check {finger}{}", if may_move { "" } else { " in place" }));
+            self.log.borrow_mut().push(format!(
+                "check {finger}{}",
+                if may_move { "" } else { " in place" }
+            ));
             self.failing(Step::Check, finger)?;
             Ok(check_of(finger, self.check_problem.clone()))
         }
@@ -775,9 +779,17 @@ mod tests {
     }
 
     impl Lab for FakeLab {
-        fn fit(&self, finger: usize, record: &Path, plant: &Path) -> Result<FitSummary, StepFailure> {
+        fn fit(
+            &self,
+            finger: usize,
+            record: &Path,
+            plant: &Path,
+        ) -> Result<FitSummary, StepFailure> {
             self.log.borrow_mut().push(format!("fit {finger}"));
-            assert!(record.exists(), "the fit gets the identify step's recording");
+            assert!(
+                record.exists(),
+                "the fit gets the identify step's recording"
+            );
             if self.fail == Some((Step::Fit, finger)) {
                 return Err(StepFailure::finger(finger, "replay diverged"));
             }
@@ -865,7 +877,14 @@ mod tests {
         let r = run(&opts, &mut rig, &lab, &mut ui).unwrap();
         assert_eq!(
             *log.borrow(),
-            ["home [1]", "check 1", "identify 1", "fit 1", "tune 1", "reload"]
+            [
+                "home [1]",
+                "check 1",
+                "identify 1",
+                "fit 1",
+                "tune 1",
+                "reload"
+            ]
         );
         assert!(r.applied.is_some());
         let c = Config::load(&r.config).unwrap();
@@ -918,10 +937,30 @@ mod tests {
 
     #[test]
     fn every_failing_step_stops_the_wizard_naming_it_and_holds_the_fingers() {
-        let cases: Vec<(Option<(Step, usize, String)>, Option<(Step, usize)>, Step, &str)> = vec![
-            (Some((Step::Home, 1, "homing_timeout".into())), None, Step::Home, "check 1"),
-            (Some((Step::Check, 1, "socket".into())), None, Step::Check, "check 1"),
-            (Some((Step::Identify, 1, "refused".into())), None, Step::Identify, "identify 1"),
+        let cases: Vec<(
+            Option<(Step, usize, String)>,
+            Option<(Step, usize)>,
+            Step,
+            &str,
+        )> = vec![
+            (
+                Some((Step::Home, 1, "homing_timeout".into())),
+                None,
+                Step::Home,
+                "check 1",
+            ),
+            (
+                Some((Step::Check, 1, "socket".into())),
+                None,
+                Step::Check,
+                "check 1",
+            ),
+            (
+                Some((Step::Identify, 1, "refused".into())),
+                None,
+                Step::Identify,
+                "identify 1",
+            ),
             (None, Some((Step::Fit, 1)), Step::Fit, "fit 1"),
             (None, Some((Step::Tune, 1)), Step::Tune, "tune 1"),
         ];
@@ -933,7 +972,9 @@ mod tests {
             assert_eq!(e.finger, Some(1), "{e}");
             let msg = e.to_string();
             assert!(
-                msg.starts_with(&format!("commissioning stopped at step `{step}`, finger 1: ")),
+                msg.starts_with(&format!(
+                    "commissioning stopped at step `{step}`, finger 1: "
+                )),
                 "{msg}"
             );
             assert!(msg.contains("finger 2: idle [hold]"), "{msg}");
@@ -975,18 +1016,31 @@ mod tests {
         assert_eq!(e.step, Step::Home);
         assert_eq!(e.finger, Some(1));
         assert!(e.problem.contains("homing_timeout"), "{e}");
-        assert!(e.problem.contains("the checks found: finger 1: no supply pressure"), "{e}");
+        assert!(
+            e.problem
+                .contains("the checks found: finger 1: no supply pressure"),
+            "{e}"
+        );
         assert_eq!(*log.borrow(), ["home [1]", "reset 1", "check 1", "hold"]);
         // A finger that moved the wrong way is checked where it stands (no closed loop).
         let (_d, mut rig, lab, log, opts) = setup(
-            Some((Step::Home, 1, "homing faulted: homing_wrong_direction".into())),
+            Some((
+                Step::Home,
+                1,
+                "homing faulted: homing_wrong_direction".into(),
+            )),
             None,
         );
         run(&opts, &mut rig, &lab, &mut Quiet(vec![], None)).unwrap_err();
-        assert_eq!(*log.borrow(), ["home [1]", "reset 1", "check 1 in place", "hold"]);
+        assert_eq!(
+            *log.borrow(),
+            ["home [1]", "reset 1", "check 1 in place", "hold"]
+        );
         // Checks that pass: the homing settings are named instead.
-        let (_d, mut rig, lab, _log, opts) =
-            setup(Some((Step::Home, 1, "homing faulted: homing_timeout".into())), None);
+        let (_d, mut rig, lab, _log, opts) = setup(
+            Some((Step::Home, 1, "homing faulted: homing_timeout".into())),
+            None,
+        );
         let e = run(&opts, &mut rig, &lab, &mut Quiet(vec![], None)).unwrap_err();
         assert!(e.problem.contains("[finger.homing]"), "{e}");
     }

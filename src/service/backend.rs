@@ -303,7 +303,11 @@ impl Backend for DaemonBackend {
             },
             last_reload: self.lock_last().clone(),
             // Absolute, so a client in another directory finds it (`tpgctl commission`).
-            config_file: self.h.config_path.as_deref().map(|p| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())),
+            config_file: self
+                .h
+                .config_path
+                .as_deref()
+                .map(|p| std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())),
         }
     }
 

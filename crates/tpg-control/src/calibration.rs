@@ -683,7 +683,10 @@ mod tests {
         .unwrap();
         for (count, mm) in [(-20_000, 0.0), (7, 3.3), (31_000, -1.0)] {
             cal.set_zero_at(count, mm);
-            assert!((cal.mm_from_counts(count) - mm).abs() <= 0.075 + 1e-12, "{count} {mm}");
+            assert!(
+                (cal.mm_from_counts(count) - mm).abs() <= 0.075 + 1e-12,
+                "{count} {mm}"
+            );
         }
         assert_eq!(cal.set_zero_at(500, 0.0), 500);
         assert_eq!(cal.zero_count(), 500);

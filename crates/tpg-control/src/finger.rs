@@ -65,10 +65,10 @@ use serde::{Deserialize, Serialize};
 use tpg_protocol::{AdcCode, DacCode};
 
 use crate::calibration::{Calibration, CalibrationError, CalibrationParams};
+use crate::excite::{ProgramEnd, StartRefusal, ValveProgram, SPEED_WINDOW_TICKS};
 use crate::homing::{
     Homing, HomingEvent, HomingFault, HomingParams, HomingSample, HomingStatus, HomingStep,
 };
-use crate::excite::{ProgramEnd, StartRefusal, ValveProgram, SPEED_WINDOW_TICKS};
 use crate::{ControlOutput, Controller, ControllerParams, ParamError, Reference};
 
 /// The valve's closed centre, V (MPYE-5: 0–10 V setpoint, all ports closed at 5 V).
@@ -1554,8 +1554,7 @@ impl Finger {
     /// The valve output that drives towards the retracted stop: the open-loop output moved
     /// `homing.seek_offset_v` towards retraction (`5 + valve_sign · u` with u < 0 retracts).
     pub fn homing_seek_v(&self) -> f64 {
-        (self.open_loop_v()
-            - f64::from(self.config.valve_sign) * self.config.homing.seek_offset_v)
+        (self.open_loop_v() - f64::from(self.config.valve_sign) * self.config.homing.seek_offset_v)
             .clamp(0.0, 10.0)
     }
 

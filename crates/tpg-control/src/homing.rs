@@ -100,7 +100,9 @@ impl HomingParams {
     /// Checks every key for `period_s`; paths are `homing.<field>`.
     pub fn validate(&self, period_s: f64) -> Result<(), ParamError> {
         const P: &str = "homing";
-        if !(self.seek_offset_v.is_finite() && self.seek_offset_v > 0.0 && self.seek_offset_v <= 5.0)
+        if !(self.seek_offset_v.is_finite()
+            && self.seek_offset_v > 0.0
+            && self.seek_offset_v <= 5.0)
         {
             return Err(ParamError::new(
                 P,
@@ -422,7 +424,13 @@ mod tests {
 
     /// A toy plant: the count falls by one every `every` periods until `stop`, chamber B fills
     /// to `supply` kPa with a 50 ms time constant once the piston is there, A vents.
-    fn run_seek(h: &mut Homing, start: i32, stop: i32, every: u32, supply: f64) -> (HomingStep, u32) {
+    fn run_seek(
+        h: &mut Homing,
+        start: i32,
+        stop: i32,
+        every: u32,
+        supply: f64,
+    ) -> (HomingStep, u32) {
         let mut count = start;
         let mut pb = 0.3 * supply;
         let mut pa = 0.4 * supply;

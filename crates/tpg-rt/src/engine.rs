@@ -1227,8 +1227,8 @@ const UPTIME_WRAP_MARGIN_MS: u32 = 60_000;
 /// Whether `now` comes from an MCU that rebooted since `prev`: its uptime went back (except the
 /// wrap after 49.7 days) or it newly reports a watchdog reset.
 fn mcu_rebooted(prev: &McuStatus, now: &McuStatus) -> bool {
-    let wrapped = prev.uptime_ms > u32::MAX - UPTIME_WRAP_MARGIN_MS
-        && now.uptime_ms < UPTIME_WRAP_MARGIN_MS;
+    let wrapped =
+        prev.uptime_ms > u32::MAX - UPTIME_WRAP_MARGIN_MS && now.uptime_ms < UPTIME_WRAP_MARGIN_MS;
     (now.uptime_ms < prev.uptime_ms && !wrapped)
         || (now.faults.contains(McuFaults::WATCHDOG_RESET)
             && !prev.faults.contains(McuFaults::WATCHDOG_RESET))
@@ -1256,7 +1256,10 @@ mod tests {
         assert!(!mcu_rebooted(&st(1000, e), &st(1000, e)));
         assert!(mcu_rebooted(&st(90_000, e), &st(12, e)));
         assert!(!mcu_rebooted(&st(u32::MAX - 50, e), &st(40, e)), "the wrap");
-        assert!(mcu_rebooted(&st(5000, e), &st(6000, McuFaults::WATCHDOG_RESET)));
+        assert!(mcu_rebooted(
+            &st(5000, e),
+            &st(6000, McuFaults::WATCHDOG_RESET)
+        ));
         let w = McuFaults::WATCHDOG_RESET;
         assert!(!mcu_rebooted(&st(5000, w), &st(6000, w)), "still latched");
     }

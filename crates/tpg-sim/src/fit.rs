@@ -236,7 +236,10 @@ impl Series {
             ));
         }
         for (column, f) in [
-            ("t_s", (|r: &SampleRecord| r.t_s) as fn(&SampleRecord) -> f64),
+            (
+                "t_s",
+                (|r: &SampleRecord| r.t_s) as fn(&SampleRecord) -> f64,
+            ),
             ("valve_v", |r| r.valve_v),
             ("position_mm", |r| r.position_mm),
             ("pa_kpa", |r| r.pa_kpa),
@@ -383,7 +386,8 @@ impl Problem<'_> {
             plant.params().pressure_floor_kpa * 1e3,
             plant.params().pressure_ceiling_kpa * 1e3,
         );
-        let p_abs = |meas: f64, rate: f64| (atm + 1e3 * (meas + tau_s * rate)).clamp(floor, ceiling);
+        let p_abs =
+            |meas: f64, rate: f64| (atm + 1e3 * (meas + tau_s * rate)).clamp(floor, ceiling);
         let (x0, p1, p2) = (
             w.x0_mm.clamp(0.0, stroke),
             p_abs(w.pa0_kpa, w.dpa_kpa_s),
@@ -393,7 +397,10 @@ impl Problem<'_> {
         // (the spool settles within ~11 ms: ζ = 0.7 at 80 Hz) from the recorded state, then
         // restart the piston and chambers from it with the spool where those setpoints put it.
         let pre = w.k0 - SPOOL_PREROLL;
-        if plant.set_rest_state(x0, p1, p2, s.valve_v[pre - 1]).is_err() {
+        if plant
+            .set_rest_state(x0, p1, p2, s.valve_v[pre - 1])
+            .is_err()
+        {
             return false;
         }
         for k in pre..w.k0 {
@@ -526,13 +533,19 @@ fn encode(plant: &PlantParams, sensors: &SensorParams) -> Vec<f64> {
 }
 
 /// The plant and sensors of θ: `base` with each key set (clipped to its range).
-fn decode(theta: &[f64], base: &PlantParams, sensors: &SensorParams) -> (PlantParams, SensorParams) {
+fn decode(
+    theta: &[f64],
+    base: &PlantParams,
+    sensors: &SensorParams,
+) -> (PlantParams, SensorParams) {
     let mut p = base.clone();
     let mut s = sensors.clone();
     let value = |i: usize, k: FitKey, fc: f64| match transform(k) {
         Transform::Log { shift } => theta[i].clamp(-700.0, 700.0).exp() - shift,
         Transform::Linear { scale } => theta[i] * scale,
-        Transform::StaticRatio => fc * (1.0 + (theta[i].clamp(-700.0, 700.0).exp() - 0.01).max(0.0)),
+        Transform::StaticRatio => {
+            fc * (1.0 + (theta[i].clamp(-700.0, 700.0).exp() - 0.01).max(0.0))
+        }
     };
     // Coulomb before static: static is relative to it.
     let ic = FitKey::ALL
@@ -659,8 +672,7 @@ fn levenberg_marquardt(
                 let mut t = theta.clone();
                 t[j] += h;
                 let rj = flat_residuals(problem, &t, windows)?;
-                (rj.len() == r.len())
-                    .then(|| rj.iter().zip(&r).map(|(a, b)| (a - b) / h).collect())
+                (rj.len() == r.len()).then(|| rj.iter().zip(&r).map(|(a, b)| (a - b) / h).collect())
             })
             .collect();
         if cols.iter().any(Option::is_none) {
@@ -968,7 +980,10 @@ fn pick_finger(
     let list = if have.is_empty() {
         "none (no row has a finger column)".to_string()
     } else {
-        have.iter().map(usize::to_string).collect::<Vec<_>>().join(", ")
+        have.iter()
+            .map(usize::to_string)
+            .collect::<Vec<_>>()
+            .join(", ")
     };
     let err = |reason: String| FitError::Finger {
         path: path.to_path_buf(),
@@ -1013,7 +1028,14 @@ fn replay_all(
             let mut p = proto.clone();
             let mut t = Trace::default();
             let mut r = Vec::new();
-            problem.replay(&mut p, keep, tau_s, &problem.windows[i], Some(&mut t), &mut r);
+            problem.replay(
+                &mut p,
+                keep,
+                tau_s,
+                &problem.windows[i],
+                Some(&mut t),
+                &mut r,
+            );
             t
         })
         .collect();
@@ -1201,7 +1223,11 @@ fn plot_traces(path: &Path, title: &str, traces: &[Trace]) -> Result<(), String>
     let t0 = ts.clone().fold(f64::INFINITY, f64::min);
     let t1 = ts.fold(f64::NEG_INFINITY, f64::max).max(t0 + 1e-3);
     let span = |f: &dyn Fn(&Trace) -> Vec<f64>| {
-        let v: Vec<f64> = traces.iter().flat_map(f).filter(|v| v.is_finite()).collect();
+        let v: Vec<f64> = traces
+            .iter()
+            .flat_map(f)
+            .filter(|v| v.is_finite())
+            .collect();
         let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
         let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let pad = ((hi - lo) * 0.05).max(1e-3);
@@ -1255,7 +1281,11 @@ fn plot_traces(path: &Path, title: &str, traces: &[Trace]) -> Result<(), String>
             .draw()
             .map_err(|e| e.to_string())?;
         for (rec, sim, colour) in lines {
-            let rec_colour = if unit == "mm" { BLACK.mix(0.8) } else { BLACK.mix(0.35) };
+            let rec_colour = if unit == "mm" {
+                BLACK.mix(0.8)
+            } else {
+                BLACK.mix(0.35)
+            };
             for t in traces {
                 chart
                     .draw_series(LineSeries::new(
@@ -1290,11 +1320,12 @@ pub fn fit_cli(
         path: record.to_path_buf(),
         message: e.to_string(),
     })?;
-    let records =
-        crate::record::read_csv(std::io::BufReader::new(file)).map_err(|source| FitError::Record {
+    let records = crate::record::read_csv(std::io::BufReader::new(file)).map_err(|source| {
+        FitError::Record {
             path: record.to_path_buf(),
             source,
-        })?;
+        }
+    })?;
     let name = record.display().to_string();
     let report = fit_records(&records, record, &name, opts)?;
     report.fitted.save(out)?;
@@ -1321,7 +1352,11 @@ mod tests {
         let (q, t) = decode(&theta, &PlantParams::default(), &s);
         for k in FitKey::ALL {
             let (a, b) = (k.get(&p, &s), k.get(&q, &t));
-            assert!((a - b).abs() <= 1e-9 * a.abs().max(1.0), "{}: {a} vs {b}", k.key());
+            assert!(
+                (a - b).abs() <= 1e-9 * a.abs().max(1.0),
+                "{}: {a} vs {b}",
+                k.key()
+            );
         }
     }
 

@@ -231,7 +231,11 @@ impl SimFinger {
         let pa = self.filtered_kpa[0] + self.offset_kpa[0] + noise[0];
         let pb = self.filtered_kpa[1] + self.offset_kpa[1] + noise[1];
         // Swapped cables: each sensor (with its own offset) lands on the other channel.
-        let (pa, pb) = if self.swap_channels { (pb, pa) } else { (pa, pb) };
+        let (pa, pb) = if self.swap_channels {
+            (pb, pa)
+        } else {
+            (pa, pb)
+        };
         RawFeedback {
             encoder_count: self.cal.counts_from_mm(self.plant.position_mm()),
             pa_code: self.cal.pressure_a().code(pa),

@@ -45,9 +45,21 @@ fn far_plants() -> Vec<(&'static str, PlantParams, SensorParams)> {
         ..SensorParams::default()
     };
     vec![
-        ("supply 450, friction x2, load +40 N, null +0.15 V", a, SensorParams::default()),
-        ("supply 700, friction x0.5, mass x2, load -40 N, null -0.2 V", b, SensorParams::default()),
-        ("mass x2, friction x1.5, load +20 N, null +0.3 V, leak x1.7, dead zone 0.5 V, lag 5 ms", c, slow),
+        (
+            "supply 450, friction x2, load +40 N, null +0.15 V",
+            a,
+            SensorParams::default(),
+        ),
+        (
+            "supply 700, friction x0.5, mass x2, load -40 N, null -0.2 V",
+            b,
+            SensorParams::default(),
+        ),
+        (
+            "mass x2, friction x1.5, load +20 N, null +0.3 V, leak x1.7, dead zone 0.5 V, lag 5 ms",
+            c,
+            slow,
+        ),
     ]
 }
 
@@ -125,13 +137,21 @@ fn failures(
         .filter_map(|t| {
             let (f, v) = ((t.value)(fitted.0, fitted.1), (t.value)(truth.0, truth.1));
             let allowed = t.abs.max(t.rel * v.abs());
-            ((f - v).abs() > allowed || !f.is_finite())
-                .then(|| format!("{}: fitted {f:.4}, true {v:.4}, allowed ±{allowed:.4}", t.key))
+            ((f - v).abs() > allowed || !f.is_finite()).then(|| {
+                format!(
+                    "{}: fitted {f:.4}, true {v:.4}, allowed ±{allowed:.4}",
+                    t.key
+                )
+            })
         })
         .collect()
 }
 
-fn fit(plant: &PlantParams, sensors: &SensorParams, seed: u64) -> (FitReport, Vec<tpg_control::record::SampleRecord>) {
+fn fit(
+    plant: &PlantParams,
+    sensors: &SensorParams,
+    seed: u64,
+) -> (FitReport, Vec<tpg_control::record::SampleRecord>) {
     let rows = identification_record(plant, sensors, &FingerConfig::default(), &plan(), 0, seed)
         .expect("the identification experiment runs");
     let opts = FitOptions::default();
@@ -144,7 +164,10 @@ fn the_start_is_outside_the_tolerances() {
     let d = (PlantParams::default(), SensorParams::default());
     for (name, p, s) in far_plants() {
         let f = failures((&d.0, &d.1), (&p, &s));
-        assert!(f.len() >= 3, "{name}: the defaults pass too many tolerances: {f:?}");
+        assert!(
+            f.len() >= 3,
+            "{name}: the defaults pass too many tolerances: {f:?}"
+        );
     }
 }
 
@@ -159,13 +182,22 @@ fn fits_three_far_plants_within_tolerance() {
     for (i, (name, p, s)) in far_plants().into_iter().enumerate() {
         let (r, rows) = fit(&p, &s, 11 + i as u64);
         let truth = replay_error(&rows, &FitOptions::default(), &p, &s).unwrap();
-        eprintln!("{name}\n{}\ntruth replay RMS {:.3} mm {:.2} kPa", r.table(), truth.1, truth.2);
+        eprintln!(
+            "{name}\n{}\ntruth replay RMS {:.3} mm {:.2} kPa",
+            r.table(),
+            truth.1,
+            truth.2
+        );
         let f = failures((&r.fitted.plant, &r.fitted.sensors), (&p, &s));
         if !f.is_empty() {
             all.push(format!("{name}:\n  {}", f.join("\n  ")));
         }
         // The fit replays the record far better than its start did.
-        assert!(r.rms_position_mm < 0.5 * r.start_rms.0, "{name}: {:?}", (r.rms_position_mm, r.start_rms));
+        assert!(
+            r.rms_position_mm < 0.5 * r.start_rms.0,
+            "{name}: {:?}",
+            (r.rms_position_mm, r.start_rms)
+        );
     }
     assert!(all.is_empty(), "{}", all.join("\n"));
 }
@@ -212,4 +244,3 @@ fn fit_bench() {
         println!("{s}");
     }
 }
-
