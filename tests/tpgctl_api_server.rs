@@ -41,6 +41,8 @@ impl Backend for Scripted {
             bound_exits: 7 + index as u32,
             bound_reopens: 3,
             program: None,
+            homing: "not_homed".into(),
+            homing_required: false,
         };
         StatusReport {
             cycle: 1234,

@@ -1757,6 +1757,17 @@ mod tests {
 
     /// The acknowledgement names a command by the same word the request used.
     #[test]
+    fn home_names_a_bad_finger() {
+        let e = parse_request(r#"{"cmd":"home","finger":3}"#).unwrap_err();
+        assert_eq!(e.kind, ErrorKind::BadValue);
+        assert!(e.message.contains("finger = 3"), "{e}");
+        parse_request(r#"{"cmd":"home","finger":2}"#)
+            .unwrap()
+            .validate()
+            .unwrap();
+    }
+
+    #[test]
     fn command_names_are_the_request_names() {
         let step = Trajectory::Step {
             to_mm: 1.0,
@@ -1800,6 +1811,10 @@ mod tests {
             (
                 Request::Reset { finger: None },
                 Command::Reset { finger: None },
+            ),
+            (
+                Request::Home { finger: Some(2) },
+                Command::Home { finger: Some(2) },
             ),
         ];
         for (request, command) in pairs {
@@ -1966,6 +1981,7 @@ mod tests {
             r#"{"cmd":"trajectory","finger":0,"trajectory":{"kind":"step","to_mm":10}}"#,
             r#"{"cmd":"estop"}"#,
             r#"{"cmd":"reset"}"#,
+            r#"{"cmd":"home"}"#,
             r#"{"cmd":"reload"}"#,
             r#"{"cmd":"stats"}"#,
             r#"{"cmd":"record","seconds":1}"#,
@@ -1979,7 +1995,7 @@ mod tests {
             for stray in ["finger_typo", "path", "finger"] {
                 // `finger` is a real field of move, trajectory and reset.
                 if stray == "finger"
-                    && ["move", "trajectory", "reset", "excite"].contains(&req.name())
+                    && ["move", "trajectory", "reset", "home", "excite"].contains(&req.name())
                 {
                     continue;
                 }
@@ -1994,7 +2010,7 @@ mod tests {
         }
         assert_eq!(
             seen.len(),
-            12,
+            13,
             "a command is missing from this test: {seen:?}"
         );
         // Inside the trajectory too.

@@ -113,12 +113,10 @@ fn position_fingers(cmd: &Command) -> Option<[bool; api::FINGERS]> {
         Command::Move {
             finger: Some(i), ..
         }
-        | Command::Trajectory { finger: i, .. } => std::array::from_fn(|k| k == *i),
-        // An open-loop program is guarded by its own window, not refused when not homed (the
-        // commissioning checks diagnose a finger whose homing failed with one).
-        Command::Excite { .. } | Command::Estop | Command::Reset { .. } | Command::Home { .. } => {
-            return None
-        }
+        | Command::Trajectory { finger: i, .. }
+        // An open-loop program's window is in mm: it needs the zero too.
+        | Command::Excite { finger: i, .. } => std::array::from_fn(|k| k == *i),
+        Command::Estop | Command::Reset { .. } | Command::Home { .. } => return None,
     })
 }
 

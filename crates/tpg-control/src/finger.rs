@@ -1261,6 +1261,9 @@ impl Finger {
         if self.state == FingerState::OpenLoop {
             self.program_end = Some(ProgramEnd::Superseded);
         }
+        // A program aborts a homing (the engine refuses one while homing; this keeps the
+        // finger's own state consistent).
+        self.homing.cancel();
         let old_program = self.program.replace(program);
         let old_reference = self.reference.take();
         self.state = FingerState::OpenLoop;
@@ -1518,6 +1521,9 @@ impl Finger {
         if matches!(self.state, FingerState::Fault(_)) {
             return None;
         }
+        if self.state == FingerState::OpenLoop {
+            self.program_end = Some(ProgramEnd::Superseded);
+        }
         self.state = FingerState::Homing;
         self.stop = None;
         self.homed = false;
@@ -1602,7 +1608,7 @@ impl Finger {
             HomingStep::Done => {
                 self.state = FingerState::Idle;
                 if self.config.stop.idle == StopAction::Hold {
-                    // Carry on with the back-off's hold (its target and integrals): no bump.
+                    // Carry on with the back-off's hold, its target and integrals: no bump.
                     self.stop = Some(StopAction::Hold);
                 } else {
                     self.begin_stop();

@@ -41,13 +41,14 @@ pub struct HomingParams {
     /// Position commands (move, grip, release, trajectories) to a finger that is not homed are
     /// refused. Default `false`, so the simulator (whose encoder zero is right at power-up) and
     /// the shipped configs run without homing; a real rig, whose incremental encoder starts at an
-    /// arbitrary count after every MCU power-up, sets it `true` (docs/commissioning.md).
+    /// arbitrary count after every MCU power-up, sets it `true` (docs/operating.md "Homing").
     pub required: bool,
     /// Valve opening towards retraction while seeking, V from the open-loop output
-    /// (`stop.null_v`, else `safe_output_v`), in (0, 5]. Default 1.5 V: well past the MPYE-5's
-    /// overlap (the simulator's valve passes ~1 % of its flow at 0.36 V) so that the stop is reached
-    /// in a second or two from full extension even against twice the nominal friction, and far
-    /// from the 5 V of full flow (~2 m/s) so the piston meets the stop gently.
+    /// (`stop.null_v`, else `safe_output_v`), in (0, 5]. Default 1 V: well past the MPYE-5's
+    /// overlap (the simulator's valve passes ~1 % of its flow at 0.36 V) and past a valve null
+    /// 0.3 V off centre, so that the stop is reached within half a second from full extension
+    /// even against twice the nominal friction and 40 N (tests/homing_engine.rs), and a fifth of
+    /// the 5 V of full flow (~2 m/s) so the piston meets the stop slower.
     pub seek_offset_v: f64,
     /// The driving chamber (B, rod side) must exceed chamber A by this much at the stop, kPa.
     /// Default 150: a quarter of the nominal 600 kPa supply, a third of a low 450 kPa one; with
@@ -71,8 +72,9 @@ pub struct HomingParams {
     /// clear of the stop so the hold does not press into it, well inside the default
     /// `release_mm` of 5 mm.
     pub backoff_mm: f64,
-    /// The back-off is done within this of its target, mm. Default 0.5 (about three counts of
-    /// the default calibration).
+    /// The back-off is done within this of its target, mm. Default 0.2 (one count of the default
+    /// calibration and a little): the hold, which carries on at the target afterwards, has
+    /// converged, so the finger does not creep on once homing has reported done.
     pub backoff_tolerance_mm: f64,
     /// Moving this far towards extension while seeking retraction is a fault, mm. Default 3 mm:
     /// more than a bounce off the stop, less than a runaway.
@@ -83,14 +85,14 @@ impl Default for HomingParams {
     fn default() -> Self {
         Self {
             required: false,
-            seek_offset_v: 1.5,
+            seek_offset_v: 1.0,
             pressure_rise_kpa: 150.0,
             pressure_hold_kpa: 15.0,
             still_ms: 200.0,
             timeout_ms: 10_000.0,
             home_mm: 0.0,
             backoff_mm: 2.0,
-            backoff_tolerance_mm: 0.5,
+            backoff_tolerance_mm: 0.2,
             wrong_direction_mm: 3.0,
         }
     }
@@ -582,7 +584,7 @@ mod tests {
         for _ in 0..500 {
             assert_eq!(h.step(Some(&sample(0, 0.0, 600.0))), HomingStep::Backoff);
         }
-        // At 13 counts = 1.95 mm, within 0.5 mm of 2 mm: done after the still window.
+        // At 13 counts = 1.95 mm, within 0.2 mm of 2 mm: done after the still window.
         let mut k = 0;
         loop {
             k += 1;
@@ -605,6 +607,87 @@ mod tests {
         }
         assert_eq!(last, HomingStep::Fault(HomingFault::Timeout));
         assert_eq!(h.elapsed_ticks(), 10_000);
+    }
+
+    /// A finger fed a toy seek (the count falling one per 4 ms): `fault_at` periods in, a fault.
+    fn finger_seeking(timeout_ms: f64) -> crate::finger::Finger {
+        use crate::finger::{Finger, FingerConfig};
+        let mut cfg = FingerConfig::default();
+        cfg.homing.timeout_ms = timeout_ms;
+        let mut f = Finger::new(&cfg, T).unwrap();
+        f.step(Some(&feedback(1000, 0x00)));
+        assert!(f.start_homing().is_none());
+        f
+    }
+
+    fn feedback(count: i32, status_bits: u8) -> crate::finger::FingerFeedback {
+        use tpg_protocol::AdcCode;
+        crate::finger::FingerFeedback {
+            encoder_count: count,
+            // 300 kPa in both chambers (100 kPa/V, 10 V / 4096 per code).
+            pa_code: AdcCode::new(1229).unwrap(),
+            pb_code: AdcCode::new(1229).unwrap(),
+            status_bits,
+            fresh: true,
+        }
+    }
+
+    #[test]
+    fn a_fault_mid_way_stops_homing_and_the_finger_holds_safely() {
+        use crate::finger::{FaultReason, FingerState, StopAction};
+        // A sensor fault during the seek: suspect feedback, so the open-loop output (no hold on
+        // bad feedback), not homed.
+        let mut f = finger_seeking(10_000.0);
+        let mut count = 1000;
+        for k in 0..100 {
+            if k % 4 == 0 {
+                count -= 1;
+            }
+            let out = f.step(Some(&feedback(count, 0)));
+            assert_eq!(out.state, FingerState::Homing);
+            assert_eq!(out.valve_v, 4.0, "5 V − valve_sign · 1 V: retracting");
+            assert_eq!(out.homing, HomingStatus::Homing(HomingPhase::Seek));
+        }
+        let out = f.step(Some(&feedback(count, 0x02)));
+        assert_eq!(
+            out.state,
+            FingerState::Fault(FaultReason::SensorFault(0x02))
+        );
+        assert_eq!(out.stop, Some(StopAction::SafeOutput));
+        assert_eq!(out.valve_v, 5.0);
+        assert_eq!(out.homing, HomingStatus::NotHomed);
+        // It stays stopped: the sequence does not resume.
+        for _ in 0..300 {
+            assert_eq!(f.step(Some(&feedback(count, 0))).valve_v, 5.0);
+        }
+        // A time-out mid-way: the sensors are trusted, so the hold keeps the position it stopped at.
+        let mut f = finger_seeking(300.0);
+        let mut count = 1000;
+        let mut out = f.step(None);
+        for k in 0..400 {
+            if k % 50 == 0 {
+                count -= 1; // too slow to be still, too slow to arrive
+            }
+            out = f.step(Some(&feedback(count, 0)));
+            if out.state != FingerState::Homing {
+                break;
+            }
+        }
+        assert_eq!(out.state, FingerState::Fault(FaultReason::HomingTimeout));
+        assert_eq!(
+            out.homing_event,
+            Some(HomingEvent::Failed(HomingFault::Timeout))
+        );
+        assert_eq!(out.stop, Some(StopAction::Hold));
+        assert_eq!(f.hold_target_mm(), Some(out.position_mm));
+        for _ in 0..50 {
+            let v = f.step(Some(&feedback(count, 0))).valve_v;
+            assert!(
+                (v - 5.0).abs() <= 1.0,
+                "the hold stays within hold_max_v: {v}"
+            );
+        }
+        assert!(!f.homed());
     }
 
     #[test]

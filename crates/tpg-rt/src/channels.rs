@@ -255,6 +255,10 @@ pub enum RejectReason {
     StallAlreadyRan,
     /// The request reached the RT loop after its `not_after_ns`: it was not applied.
     Expired,
+    /// No position feedback from the finger yet: an open-loop program has nothing to guard with.
+    NoFeedback,
+    /// The finger is outside the open-loop program's window (soft limits minus its margin).
+    OutsideWindow,
     /// A position command to a finger with `homing.required` that is not homed: home it first.
     NotHomed,
     /// A position command to a finger that is homing: wait for it to finish (a `Hold` or an
@@ -262,10 +266,6 @@ pub enum RejectReason {
     Homing,
     /// Homing asked for while link-up runs (the valves are not enabled yet).
     LinkingUp,
-    /// No position feedback from the finger yet: an open-loop program has nothing to guard with.
-    NoFeedback,
-    /// The finger is outside the open-loop program's window (soft limits minus its margin).
-    OutsideWindow,
 }
 
 /// Why the engine forgot that the fingers were homed.
@@ -1191,8 +1191,8 @@ fn encode_state(s: FingerState) -> u64 {
     match s {
         FingerState::Idle => 0,
         FingerState::Tracking => 1,
-        FingerState::Homing => 3,
-        FingerState::OpenLoop => 4,
+        FingerState::OpenLoop => 3,
+        FingerState::Homing => 4,
         FingerState::Fault(r) => {
             let (code, bits) = match r {
                 FaultReason::StaleFeedback => (0, 0),
@@ -1223,8 +1223,8 @@ fn decode_state(w: u64) -> FingerState {
     match w & 0xFF {
         0 => FingerState::Idle,
         1 => FingerState::Tracking,
-        3 => FingerState::Homing,
-        4 => FingerState::OpenLoop,
+        3 => FingerState::OpenLoop,
+        4 => FingerState::Homing,
         _ => FingerState::Fault(match (w >> 8) & 0xFF {
             0 => FaultReason::StaleFeedback,
             1 => FaultReason::SoftLimit,
@@ -1377,8 +1377,8 @@ mod tests {
         let mut states = vec![
             FingerState::Idle,
             FingerState::Tracking,
-            FingerState::Homing,
             FingerState::OpenLoop,
+            FingerState::Homing,
         ];
         states.extend(reasons.map(FingerState::Fault));
         for s in states {

@@ -613,12 +613,13 @@ impl<L: Link + ?Sized, C: Clock> Engine<L, C> {
         });
     }
 
-    /// Which fingers a position command addresses (None: not a position command).
+    /// Which fingers a position command (or an open-loop program) addresses (None: neither).
     fn position_targets(cmd: &EngineCommand) -> Option<[bool; FINGERS]> {
         Some(match cmd {
             EngineCommand::Move { target, .. } => std::array::from_fn(|i| target.includes(i)),
             EngineCommand::MoveEach { positions_mm } => positions_mm.map(|p| p.is_some()),
-            EngineCommand::SetReference { finger, .. } => {
+            // An open-loop program's window is in mm too: it needs the zero as much as a move.
+            EngineCommand::SetReference { finger, .. } | EngineCommand::Excite { finger, .. } => {
                 std::array::from_fn(|i| i == finger.index())
             }
             EngineCommand::SetReferences { references } => {

@@ -1093,7 +1093,7 @@ fn uncertainty(problem: &Problem<'_>, theta: &[f64], windows: &[usize]) -> Vec<f
         for i in 0..rw.len() {
             for p in 0..n {
                 g[p] += cols[p][w][i] * rw[i];
-                for q in p..n {
+                for q in 0..n {
                     a[p][q] += cols[p][w][i] * cols[q][w][i];
                 }
             }
@@ -1102,11 +1102,6 @@ fn uncertainty(problem: &Problem<'_>, theta: &[f64], windows: &[usize]) -> Vec<f
             for q in 0..n {
                 b[p][q] += g[p] * g[q];
             }
-        }
-    }
-    for p in 0..n {
-        for q in 0..p {
-            a[p][q] = a[q][p];
         }
     }
     let Some(ai) = invert(&a) else {
@@ -1160,13 +1155,12 @@ fn invert(a: &[Vec<f64>]) -> Option<Vec<Vec<f64>>> {
         for v in m[c].iter_mut() {
             *v /= d;
         }
-        for r in 0..n {
-            if r != c {
-                let f = m[r][c];
-                if f != 0.0 {
-                    for j in 0..2 * n {
-                        m[r][j] -= f * m[c][j];
-                    }
+        let pivot = m[c].clone();
+        for (r, row) in m.iter_mut().enumerate() {
+            let f = row[c];
+            if r != c && f != 0.0 {
+                for (x, y) in row.iter_mut().zip(&pivot) {
+                    *x -= f * y;
                 }
             }
         }
@@ -1240,7 +1234,14 @@ fn plot_traces(path: &Path, title: &str, traces: &[Trace]) -> Result<(), String>
         .map_err(|e| e.to_string())?;
     let panels = root.split_evenly((2, 1));
     type Pick = fn(&Trace) -> &Vec<f64>;
-    let sets: [(&str, &str, (f64, f64), Vec<(Pick, Pick, RGBColor)>); 2] = [
+    /// Caption, unit, y range, and (recorded, simulated, colour) per line.
+    type Panel = (
+        &'static str,
+        &'static str,
+        (f64, f64),
+        Vec<(Pick, Pick, RGBColor)>,
+    );
+    let sets: [Panel; 2] = [
         (
             "position: recorded (black), replayed per window (red)",
             "mm",
@@ -1368,9 +1369,9 @@ mod tests {
             vec![0.5, 0.2, 2.0],
         ];
         let ai = invert(&a).unwrap();
-        for i in 0..3 {
+        for (i, row) in a.iter().enumerate() {
             for j in 0..3 {
-                let v: f64 = (0..3).map(|k| a[i][k] * ai[k][j]).sum();
+                let v: f64 = row.iter().zip(&ai).map(|(x, r)| x * r[j]).sum();
                 assert!((v - f64::from(u8::from(i == j))).abs() < 1e-9);
             }
         }
