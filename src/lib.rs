@@ -4,7 +4,8 @@
 //! tokio service side and the daemon's start-up wiring, over the lower crates, which it
 //! re-exports under their layer names.
 
-/// Commissioning: sensor and valve checks (`tpgctl check`), and the wizard built on them.
+/// `tpgctl commission` (homing, checks, identification, fit, tuning, the applied reload) and the
+/// sensor and valve checks of `tpgctl check`.
 pub mod commission;
 /// The TOML configuration schema, its validation and the reload diff.
 pub mod config;
