@@ -937,12 +937,14 @@ mod tests {
 
     #[test]
     fn every_failing_step_stops_the_wizard_naming_it_and_holds_the_fingers() {
-        let cases: Vec<(
+        // (rig failure, lab failure, the step named, a line the log must show)
+        type Case = (
             Option<(Step, usize, String)>,
             Option<(Step, usize)>,
             Step,
-            &str,
-        )> = vec![
+            &'static str,
+        );
+        let cases: Vec<Case> = vec![
             (
                 Some((Step::Home, 1, "homing_timeout".into())),
                 None,

@@ -590,6 +590,9 @@ pub fn check_motion(
 /// A reply line, tagged by `reply`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "reply", rename_all = "snake_case")]
+// A reply is built once per request and serialised at once; boxing the status would only add an
+// allocation and a dereference at every match site.
+#[allow(clippy::large_enum_variant)]
 pub enum Reply {
     /// Answer to `status`.
     Status(StatusReport),
