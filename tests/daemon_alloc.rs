@@ -1,8 +1,8 @@
 //! The whole daemon's RT thread allocates (and frees) nothing while the service side works
 //! around it: `tpgd --sim` in this process, with the Foxglove live view and the Prometheus
 //! endpoint on, one Foxglove client streaming finger 0 and retuning through parameters (one
-//! accepted, one refused), another subscribed to every channel and never reading, and the
-//! metrics scraped (issue 13, "The RT side allocates nothing with all three enabled and a client
+//! accepted, one refused), another subscribed to every channel and never reading, an MCAP
+//! recording (`tpgctl record --format mcap`) running meanwhile, and the metrics scraped (issue 13, "The RT side allocates nothing with all three enabled and a client
 //! connected").
 //!
 //! The counting global allocator (tests/counting_alloc) counts per thread; the daemon's RT
@@ -68,7 +68,7 @@ fn scrape(port: u16) -> String {
 }
 
 #[test]
-fn the_rt_thread_allocates_nothing_with_the_live_view_clients_and_metrics() {
+fn the_rt_thread_allocates_nothing_with_the_live_view_clients_an_mcap_recording_and_metrics() {
     if !client_available() {
         return;
     }
@@ -143,6 +143,16 @@ fn the_rt_thread_allocates_nothing_with_the_live_view_clients_and_metrics() {
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
+    let mcap_file = dir.path().join("during.mcap");
+    let recording = Command::new(env!("CARGO_BIN_EXE_tpgctl"))
+        .arg("--socket")
+        .arg(dir.path().join("tpgd.sock"))
+        .args(["record", "--seconds", "3", "--format", "mcap", "--out"])
+        .arg(&mcap_file)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     let check = Command::new("python3")
         .arg(&script)
         .args([
@@ -158,6 +168,7 @@ fn the_rt_thread_allocates_nothing_with_the_live_view_clients_and_metrics() {
         .output()
         .unwrap();
     let body = scrape(metrics);
+    let recorded = recording.wait_with_output().unwrap();
     let _ = stalled.kill();
     let _ = stalled.wait();
     // Stop the in-process daemon as systemd would (the RT thread blocks the signal; the
@@ -179,6 +190,17 @@ fn the_rt_thread_allocates_nothing_with_the_live_view_clients_and_metrics() {
     assert_eq!(r["set_answer"][0]["value"], 0.003, "{r}");
     assert_eq!(r["reject_statuses"][0]["level"], 2, "{r}");
     assert!(body.contains("tpgd_cycles_total"), "{body}");
+    assert!(
+        recorded.status.success(),
+        "the MCAP recording: {}",
+        String::from_utf8_lossy(&recorded.stderr)
+    );
+    let head = std::fs::read(&mcap_file).unwrap();
+    assert!(
+        head.starts_with(b"\x89MCAP0\r\n") && head.len() > 10_000,
+        "an MCAP file of {} bytes",
+        head.len()
+    );
     let c: Vec<u64> = counts.iter().map(|x| x.load(Ordering::Relaxed)).collect();
     println!(
         "{} cycles; RT thread allocations {}, frees {}",
