@@ -125,7 +125,7 @@ impl Backend for Scripted {
     ) -> Result<RecordSummary, ApiError> {
         use tpgd::rt::channels::CycleSample;
         use tpgd::service::recorder::{RecordEnd, RecordMeta};
-        let mut enc = format.encoder().unwrap();
+        let mut enc = tpgd::service::recorder::encoder(format).unwrap();
         let mut out = Vec::new();
         enc.header(
             &RecordMeta {

@@ -42,7 +42,6 @@ pub mod cli;
 pub mod lab;
 /// The wizard's rig on a running daemon (the API socket).
 pub mod live;
-mod live_steps;
 
 use apply::{ApplyError, Fragment, Proposal, Reloader};
 use checks::FingerCheck;

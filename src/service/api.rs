@@ -28,7 +28,6 @@ use tokio::sync::{mpsc, watch, Semaphore};
 
 use crate::control::excite::ValveProgram;
 use crate::finger::FingerState;
-use crate::service::recorder::RecordFormat;
 
 /// Number of fingers a request may address (indices 0, 1, 2).
 pub const FINGERS: usize = 3;
@@ -2209,5 +2208,49 @@ mod tests {
                 to_mm: 30.0
             }
         );
+    }
+}
+
+/// The file formats a recording can be written in (the `record` request's `format`,
+/// `tpgctl record --format`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RecordFormat {
+    /// MCAP (the default): the telemetry channels of [`super::telemetry`] (the live view's
+    /// topics and schemas), JSON messages, zstd-compressed chunks; read by Foxglove, the `mcap`
+    /// CLI and libraries, ROS 2 tooling, `tpgctl plot`.
+    #[default]
+    Mcap,
+    /// The sample schema's CSV (docs/recording.md), with `#` comment lines for the header and
+    /// the trailer.
+    Csv,
+}
+
+impl RecordFormat {
+    /// The file name extension.
+    pub fn extension(self) -> &'static str {
+        match self {
+            RecordFormat::Mcap => "mcap",
+            RecordFormat::Csv => "csv",
+        }
+    }
+
+    /// The name in the API and on the command line.
+    pub fn name(self) -> &'static str {
+        self.extension()
+    }
+
+    /// The format a file name's extension names (`.mcap`, `.csv`), if it names one.
+    pub fn from_extension(path: &Path) -> Option<RecordFormat> {
+        match path.extension()?.to_str()? {
+            "mcap" => Some(RecordFormat::Mcap),
+            "csv" => Some(RecordFormat::Csv),
+            _ => None,
+        }
+    }
+
+    /// Whether its files are text (CSV) rather than binary (MCAP).
+    pub fn is_text(self) -> bool {
+        matches!(self, RecordFormat::Csv)
     }
 }

@@ -20,8 +20,27 @@ use crate::rt::setup::RtSetupReport;
 use crate::rt::stats::RtStats;
 use crate::service::api::{ApiError, ErrorKind, ReloadReport};
 use crate::service::reload::Trigger;
-use crate::service::reload_worker::{ConfigEdit, ReloadJob};
 use crate::service::systemd::Notifier;
+
+/// An edit of the running configuration (the live view's parameters).
+pub(crate) type ConfigEdit = Box<dyn FnOnce(&mut crate::config::Config) + Send>;
+
+/// A reload request for the worker; `reply` gets the outcome (API requests wait for it).
+pub(crate) struct ReloadJob {
+    pub(crate) trigger: Trigger,
+    pub(crate) reply: Option<oneshot::Sender<ReloadReport>>,
+    /// `None`: reload the config file; `Some`: apply this edit to the running configuration.
+    pub(crate) edit: Option<ConfigEdit>,
+}
+
+impl std::fmt::Debug for ReloadJob {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReloadJob")
+            .field("trigger", &self.trigger)
+            .field("edit", &self.edit.is_some())
+            .finish()
+    }
+}
 
 /// A request's acknowledgement (the engine's Applied / Retuned / Rejected event) could not be
 /// had.
@@ -168,20 +187,6 @@ impl ServiceHandles {
             reload_jobs,
             reload_jobs_rx: Arc::new(Mutex::new(Some(jobs_rx))),
         }
-    }
-
-    /// Applies `edit` to the running configuration through the reload worker, as a reload of a
-    /// file with that change would be: validated whole, the changed controllers built off-RT
-    /// and swapped bumplessly (or restarted, as the change requires), each swap acknowledged by
-    /// the RT loop, counted and kept in `status.last_reload`. A refused edit changes nothing.
-    pub(crate) async fn reload_edit(
-        &self,
-        trigger: Trigger,
-        edit: ConfigEdit,
-        timeout: Duration,
-    ) -> Result<ReloadReport, ApiError> {
-        crate::service::reload_worker::request(&self.reload_jobs, trigger, Some(edit), timeout)
-            .await
     }
 
     /// The reload worker's job queue receiver, once (the API task, which starts the worker).

@@ -15,7 +15,7 @@
 //! Each finger's gains and envelope parameters ([`PARAMETER_KEYS`]) are Foxglove parameters
 //! named `finger.N.controller.<key>` (config key `finger[N].controller.<key>`). A client's
 //! `setParameters` becomes one job of the reload worker, an edit of the running configuration
-//! ([`ServiceHandles::reload_edit`]): validated whole, swapped bumplessly (λ and μ restart the
+//! ([`crate::service::reload_worker::reload_edit`]): validated whole, swapped bumplessly (λ and μ restart the
 //! controller, as a reload of the file would), acknowledged by the RT loop, counted among the
 //! reloads and shown in `status.last_reload` (trigger `parameters`). The client gets the values
 //! then in force: the new ones, or on a refusal the unchanged ones and an error status with the
@@ -253,7 +253,14 @@ async fn set_parameters(
                     n.set(c, *v);
                 }
             });
-            match h.reload_edit(Trigger::Parameters, edit, SET_TIMEOUT).await {
+            match crate::service::reload_worker::reload_edit(
+                h,
+                Trigger::Parameters,
+                edit,
+                SET_TIMEOUT,
+            )
+            .await
+            {
                 Ok(r) if !r.applied => Err(r.error.unwrap_or_default()),
                 Ok(r) => Ok(r.error),
                 Err(e) => Err(e.message),

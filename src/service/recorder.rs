@@ -11,7 +11,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use crate::control::record::{flag_value, state_code, SampleRecord, COLUMNS};
 use crate::rt::channels::{CycleSample, EngineStatus};
@@ -81,56 +81,14 @@ pub struct RecordEnd {
     pub stopped: Option<String>,
 }
 
-/// The file formats a recording can be written in (the `record` request's `format`,
-/// `tpgctl record --format`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RecordFormat {
-    /// MCAP (the default): the telemetry channels of [`super::telemetry`] (the live view's
-    /// topics and schemas), JSON messages, zstd-compressed chunks; read by Foxglove, the `mcap`
-    /// CLI and libraries, ROS 2 tooling, `tpgctl plot`.
-    #[default]
-    Mcap,
-    /// The sample schema's CSV (docs/recording.md), with `#` comment lines for the header and
-    /// the trailer.
-    Csv,
-}
+pub use super::api::RecordFormat;
 
-impl RecordFormat {
-    /// The file name extension.
-    pub fn extension(self) -> &'static str {
-        match self {
-            RecordFormat::Mcap => "mcap",
-            RecordFormat::Csv => "csv",
-        }
-    }
-
-    /// The name in the API and on the command line.
-    pub fn name(self) -> &'static str {
-        self.extension()
-    }
-
-    /// The format a file name's extension names (`.mcap`, `.csv`), if it names one.
-    pub fn from_extension(path: &Path) -> Option<RecordFormat> {
-        match path.extension()?.to_str()? {
-            "mcap" => Some(RecordFormat::Mcap),
-            "csv" => Some(RecordFormat::Csv),
-            _ => None,
-        }
-    }
-
-    /// Whether its files are text (CSV) rather than binary (MCAP).
-    pub fn is_text(self) -> bool {
-        matches!(self, RecordFormat::Csv)
-    }
-
-    /// A fresh encoder.
-    pub fn encoder(self) -> Result<Box<dyn RecordEncoder>, RecorderError> {
-        Ok(match self {
-            RecordFormat::Mcap => Box::new(McapEncoder::new()?),
-            RecordFormat::Csv => Box::new(CsvEncoder),
-        })
-    }
+/// A fresh encoder for `format`.
+pub fn encoder(format: RecordFormat) -> Result<Box<dyn RecordEncoder>, RecorderError> {
+    Ok(match format {
+        RecordFormat::Mcap => Box::new(McapEncoder::new()?),
+        RecordFormat::Csv => Box::new(CsvEncoder),
+    })
 }
 
 /// Turns a recording into the bytes of its file, piece by piece, appending to `out`. What has
@@ -849,7 +807,7 @@ mod tests {
 
     #[test]
     fn the_csv_encoder_writes_what_the_reader_reads_with_header_and_trailer() {
-        let mut enc = RecordFormat::Csv.encoder().unwrap();
+        let mut enc = encoder(RecordFormat::Csv).unwrap();
         let mut out = Vec::new();
         enc.header(&meta(), &mut out).unwrap();
         let mut s = sample(3);
@@ -885,7 +843,7 @@ mod tests {
     /// An MCAP recording of `n` samples in pieces of `per_piece` samples (one flush each, with
     /// the status), and the pieces' ends.
     fn mcap_pieces(n: u64, per_piece: u64, trailer: bool) -> (Vec<u8>, Vec<usize>) {
-        let mut enc = RecordFormat::Mcap.encoder().unwrap();
+        let mut enc = encoder(RecordFormat::Mcap).unwrap();
         let mut out = Vec::new();
         let mut ends = Vec::new();
         enc.header(&meta(), &mut out).unwrap();

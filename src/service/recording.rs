@@ -211,7 +211,7 @@ pub async fn stream<W: RecordSink>(
     let encode_error = |e: super::recorder::RecorderError| {
         ApiError::new(ErrorKind::Unavailable, format!("record: {e}"))
     };
-    let mut enc = format.encoder().map_err(encode_error)?;
+    let mut enc = super::recorder::encoder(format).map_err(encode_error)?;
     let mut gaps = Gaps::new(meta.sample_decimation);
     let mut end = RecordEnd {
         rows: 0,

@@ -23,28 +23,23 @@ use crate::rt::channels::{EngineCommand, EngineEvent};
 /// files, non-blocking, so this bounds only a hung filesystem such as a dead NFS server).
 pub const RELOAD_READ_TIMEOUT: Duration = Duration::from_secs(5);
 
-/// An edit of the running configuration (the live view's parameters).
-pub(crate) type ConfigEdit = Box<dyn FnOnce(&mut crate::config::Config) + Send>;
-
-/// A reload request for the worker; `reply` gets the outcome (API requests wait for it).
-pub(crate) struct ReloadJob {
-    pub(crate) trigger: Trigger,
-    pub(crate) reply: Option<oneshot::Sender<ReloadReport>>,
-    /// `None`: reload the config file; `Some`: apply this edit to the running configuration.
-    pub(crate) edit: Option<ConfigEdit>,
-}
-
-impl std::fmt::Debug for ReloadJob {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ReloadJob")
-            .field("trigger", &self.trigger)
-            .field("edit", &self.edit.is_some())
-            .finish()
-    }
-}
+pub(crate) use super::handles::{ConfigEdit, ReloadJob};
 
 /// Where a live-view parameter change says it came from (the origin in its error messages).
 pub const PARAMETERS_ORIGIN: &str = "live view setParameters";
+
+/// Applies `edit` to the running configuration as a reload of a file with that change would be:
+/// validated whole, the changed controllers built off-RT and swapped bumplessly (or restarted,
+/// as the change requires), each swap acknowledged by the RT loop, counted and kept in
+/// `status.last_reload`. A refused edit changes nothing.
+pub(crate) async fn reload_edit(
+    h: &ServiceHandles,
+    trigger: Trigger,
+    edit: ConfigEdit,
+    timeout: Duration,
+) -> Result<ReloadReport, super::api::ApiError> {
+    request(&h.reload_jobs, trigger, Some(edit), timeout).await
+}
 
 /// Queues `job` (its `reply` is set here) and waits at most `timeout` for the worker's report.
 pub(crate) async fn request(

@@ -25,7 +25,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::finger::FaultReason;
+use crate::fault::FaultReason;
 use crate::ParamError;
 
 /// Most segments one program may have (a bound, so a program is small and its walk is O(1)).

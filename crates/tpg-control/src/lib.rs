@@ -37,6 +37,7 @@
 pub mod calibration;
 /// Open-loop valve programs for identification (issue 12).
 pub mod excite;
+pub mod fault;
 /// One finger: calibration, safety limits, reference and controller behind a state machine.
 pub mod finger;
 pub mod fopid;
