@@ -264,9 +264,10 @@ fn api_md_names_the_links_counters_and_the_records_columns() {
         assert!(!API.contains(old), "docs/api.md still says `{old}`");
     }
     // `record`: the columns listed are exactly the one sample schema.
+    // The section's prose, its code blocks (the example replies) left out.
     let rec = section(API, "### `record`");
-    let prose = &rec[..rec.find("```json").unwrap()];
-    let listed: BTreeSet<&str> = backticked(prose)
+    let prose: String = rec.split("```").step_by(2).collect::<Vec<_>>().join("\n");
+    let listed: BTreeSet<&str> = backticked(&prose)
         .into_iter()
         .flat_map(|w| w.split(','))
         .map(str::trim)
