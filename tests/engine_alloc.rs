@@ -334,7 +334,15 @@ fn sixty_thousand_cycles_with_bursts_and_retunes_allocate_nothing() {
         status.fingers.map(|f| (f.bound_exits, f.bound_reopens))
     );
     println!("programs ended {programs_ended:?}, {programs_refused} refused outside their window");
-    for (end, at_least) in [("completed", 5), ("speed", 1), ("superseded", 1)] {
+    // A program still playing when the next burst comes is superseded by it, or ended by the
+    // e-stop of every 13th burst (`fault`): either way it was cut short from outside.
+    let cut_short = programs_ended.get("superseded").copied().unwrap_or(0)
+        + programs_ended.get("fault").copied().unwrap_or(0);
+    assert!(
+        cut_short >= 1,
+        "no program was cut short: {programs_ended:?}"
+    );
+    for (end, at_least) in [("completed", 5), ("speed", 1)] {
         assert!(
             programs_ended.get(end).copied().unwrap_or(0) >= at_least,
             "open-loop programs ended `{end}`: {programs_ended:?}"

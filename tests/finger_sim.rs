@@ -136,6 +136,11 @@ fn a_wrong_valve_sign_runs_away_and_the_soft_limit_catches_it() {
             soft_max_mm: 60.0,
             ..SafetyLimits::default()
         },
+        // The homing's back-off target must lie inside these soft limits (config validation).
+        homing: tpgd::control::homing::HomingParams {
+            home_mm: 10.0,
+            ..Default::default()
+        },
         ..FingerConfig::default()
     };
     let mut finger = Finger::new(&config, 1e-3).unwrap();
