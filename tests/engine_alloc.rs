@@ -165,43 +165,53 @@ fn sixty_thousand_cycles_with_bursts_and_retunes_allocate_nothing() {
             },
             EngineCommand::release(cfg.gripper.release_mm),
         ];
-        // An open-loop program last, so that it plays until the next burst supersedes it: a
-        // short one that completes, a long one with a speed limit its pulse breaks, or one whose
-        // window the finger is outside of (refused, the program handed back).
-        let mut program = ValveProgram::relative(match burst % 3 {
-            0 => vec![
+        // Open-loop programs last, each on a finger that cannot be faulted then (finger 1 holds
+        // in `following_error` until the next reset, so a program there would be refused for
+        // that, however the bursts fall): a short one on finger 0 that completes, a long one on
+        // finger 2 with a speed limit its pulse breaks, or one on finger 0 whose window the finger
+        // is outside of (refused, the program handed back) beside a still one on finger 2 that
+        // plays until the next burst's hold supersedes it.
+        let short = || {
+            ValveProgram::relative(vec![
                 ProgramSegment::Hold {
                     v: 0.3,
-                    duration_s: 0.002,
+                    duration_s: 0.001,
                 },
                 ProgramSegment::Ramp {
                     from_v: 0.0,
                     to_v: -0.2,
-                    duration_s: 0.002,
+                    duration_s: 0.001,
                 },
                 ProgramSegment::Chirp {
                     centre_v: 0.0,
                     amplitude_v: 0.2,
                     f0_hz: 1.0,
                     f1_hz: 20.0,
-                    duration_s: 0.004,
+                    duration_s: 0.001,
                 },
-            ],
-            _ => vec![ProgramSegment::Hold {
-                v: 1.5,
-                duration_s: 2.0,
-            }],
-        });
-        if burst % 3 == 1 {
-            program.max_speed_mm_s = 20.0;
+            ])
+        };
+        let long =
+            |v: f64| ValveProgram::relative(vec![ProgramSegment::Hold { v, duration_s: 5.0 }]);
+        let programs: Vec<(u8, ValveProgram)> = match burst % 3 {
+            0 => vec![(0, short())],
+            1 => {
+                let mut p = long(1.5);
+                p.max_speed_mm_s = 20.0;
+                vec![(2, p)]
+            }
+            _ => {
+                let mut p = long(1.5);
+                p.window_min_mm = Some(60.0);
+                vec![(0, p), (2, long(0.0))]
+            }
+        };
+        for (finger, program) in programs {
+            requests.push(EngineCommand::Excite {
+                finger: f(finger),
+                program: Box::new(program),
+            });
         }
-        if burst % 3 == 2 {
-            program.window_min_mm = Some(60.0);
-        }
-        requests.push(EngineCommand::Excite {
-            finger: f((burst % 3) as u8),
-            program: Box::new(program),
-        });
         if burst.is_multiple_of(13) {
             requests.push(EngineCommand::EStop);
             requests.push(EngineCommand::Move {
@@ -334,15 +344,7 @@ fn sixty_thousand_cycles_with_bursts_and_retunes_allocate_nothing() {
         status.fingers.map(|f| (f.bound_exits, f.bound_reopens))
     );
     println!("programs ended {programs_ended:?}, {programs_refused} refused outside their window");
-    // A program still playing when the next burst comes is superseded by it, or ended by the
-    // e-stop of every 13th burst (`fault`): either way it was cut short from outside.
-    let cut_short = programs_ended.get("superseded").copied().unwrap_or(0)
-        + programs_ended.get("fault").copied().unwrap_or(0);
-    assert!(
-        cut_short >= 1,
-        "no program was cut short: {programs_ended:?}"
-    );
-    for (end, at_least) in [("completed", 5), ("speed", 1)] {
+    for (end, at_least) in [("completed", 5), ("speed", 5), ("superseded", 5)] {
         assert!(
             programs_ended.get(end).copied().unwrap_or(0) >= at_least,
             "open-loop programs ended `{end}`: {programs_ended:?}"
