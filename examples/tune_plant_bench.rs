@@ -11,8 +11,14 @@
 //! Both are then run on the true plant (the paper's step and 0.25 Hz sine), next to the daemon's
 //! default gains. Prints the IAE of each, the ratio (b)/(a), validation pass rates and wall time.
 //!
+//! With `--fitted DIR`, (b) is instead the real fit that `tpgctl commission` wrote for each
+//! finger (`DIR/plant-finger{0,1,2}.toml`, from the identification experiment on the hidden-plant
+//! gripper: `E2E_COMMISSION_KEEP=DIR cargo test --release --test e2e_commission` keeps them), as
+//! the wizard uses it (σ × 2).
+//!
 //! `cargo run --release --example tune_plant_bench -- [--budget small|rig] [--particles P
-//! --iterations I] [--plants N] [--validation-plants N]`; tools/tune-plant-bench.sh wraps it.
+//! --iterations I] [--plants N] [--validation-plants N] [--fitted DIR]`; tools/tune-plant-bench.sh
+//! wraps it.
 
 use std::path::PathBuf;
 
@@ -171,7 +177,17 @@ fn main() -> anyhow::Result<()> {
         };
         let small = fitted(&plant, &sensors, &|_, v| 0.01 * v.abs(), &mut |_, _, _| 0.0);
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1000 + i as u64);
-        let fit = fitted(
+        let real_fit = match arg(&args, "--fitted") {
+            Some(dir) => {
+                let path = PathBuf::from(dir).join(format!("plant-finger{i}.toml"));
+                Some(
+                    FittedPlant::load(&path)
+                        .map_err(|e| anyhow::anyhow!("--fitted: {}: {e}", path.display()))?,
+                )
+            }
+            None => None,
+        };
+        let fit = real_fit.unwrap_or_else(|| fitted(
             &plant,
             &sensors,
             &|k, v| {
@@ -183,7 +199,7 @@ fn main() -> anyhow::Result<()> {
                     .map(|n| n.sample(&mut rng))
                     .unwrap_or(0.0)
             },
-        );
+        ));
         let a = tune_on_fitted(
             &base,
             &FittedEnsemble::new(&small, 1.0)?,

@@ -22,7 +22,10 @@
 //!
 //! The daemon tests take one lock: on 2 cores two daemons and a tuner at once would starve the
 //! RT loops. Timing: each step's wall time is printed by the wizard; the test prints the total.
-//! Run: `cargo test --release --test e2e_commission -- --nocapture`.
+//! Run: `cargo test --release --test e2e_commission -- --nocapture` (tools/test.sh does, after
+//! the debug suite, where they skip: unoptimised, the fitter and the tuner take far longer).
+//! `E2E_COMMISSION_KEEP=DIR` keeps the wizard's fits (`plant-finger{0,1,2}.toml`) in DIR for
+//! `tools/tune-plant-bench.sh --fitted DIR`.
 
 #[path = "live_daemon/mod.rs"]
 mod live_daemon;
@@ -292,7 +295,11 @@ fn fingers_under_test() -> Vec<usize> {
 }
 
 #[test]
-#[ignore = "issue 12 is open: the wizard does not yet get through the hidden-plant gripper (the check step's re-centring is refused on a faulted finger, and a failed homing leaves the checks no room to diagnose); run by hand: cargo test --release --test e2e_commission -- --ignored --test-threads 1"]
+#[cfg_attr(
+    debug_assertions,
+    ignore = "the wizard fits and tunes for minutes in release, far longer unoptimised: \
+              tools/test.sh runs it with --release (cargo test --release --test e2e_commission)"
+)]
 fn a_hidden_plant_gripper_is_commissioned_then_tracks_inside_its_bounds() {
     let _one = serial();
     let fingers = fingers_under_test();
@@ -332,6 +339,19 @@ fn a_hidden_plant_gripper_is_commissioned_then_tracks_inside_its_bounds() {
         "tpgctl commission: {out}\nlog:\n{}",
         d.log_text()
     );
+    // The wizard's fits, for tools/tune-plant-bench.sh --fitted DIR (the IAE of the
+    // commissioned gains against gains tuned on the true plant).
+    if let Ok(keep) = std::env::var("E2E_COMMISSION_KEEP") {
+        std::fs::create_dir_all(&keep).unwrap();
+        for e in std::fs::read_dir(&work).unwrap() {
+            let e = e.unwrap();
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name.starts_with("plant-finger") && name.ends_with(".toml") {
+                std::fs::copy(e.path(), std::path::Path::new(&keep).join(&name)).unwrap();
+            }
+        }
+        println!("the fits are kept in {keep}");
+    }
     let after_text = std::fs::read_to_string(&d.config).unwrap();
     assert_ne!(
         before_text, after_text,
@@ -412,7 +432,11 @@ fn stops_naming(fault: (&str, &str), problem: &str) {
 }
 
 #[test]
-#[ignore = "issue 12 is open: the wizard does not yet get through the hidden-plant gripper (the check step's re-centring is refused on a faulted finger, and a failed homing leaves the checks no room to diagnose); run by hand: cargo test --release --test e2e_commission -- --ignored --test-threads 1"]
+#[cfg_attr(
+    debug_assertions,
+    ignore = "the wizard fits and tunes for minutes in release, far longer unoptimised: \
+              tools/test.sh runs it with --release (cargo test --release --test e2e_commission)"
+)]
 fn a_reversed_valve_sign_stops_the_wizard_naming_it() {
     stops_naming(
         (
@@ -424,7 +448,11 @@ fn a_reversed_valve_sign_stops_the_wizard_naming_it() {
 }
 
 #[test]
-#[ignore = "issue 12 is open: the wizard does not yet get through the hidden-plant gripper (the check step's re-centring is refused on a faulted finger, and a failed homing leaves the checks no room to diagnose); run by hand: cargo test --release --test e2e_commission -- --ignored --test-threads 1"]
+#[cfg_attr(
+    debug_assertions,
+    ignore = "the wizard fits and tunes for minutes in release, far longer unoptimised: \
+              tools/test.sh runs it with --release (cargo test --release --test e2e_commission)"
+)]
 fn swapped_chamber_sensors_stop_the_wizard_naming_them() {
     stops_naming(
         (
@@ -436,7 +464,11 @@ fn swapped_chamber_sensors_stop_the_wizard_naming_them() {
 }
 
 #[test]
-#[ignore = "issue 12 is open: the wizard does not yet get through the hidden-plant gripper (the check step's re-centring is refused on a faulted finger, and a failed homing leaves the checks no room to diagnose); run by hand: cargo test --release --test e2e_commission -- --ignored --test-threads 1"]
+#[cfg_attr(
+    debug_assertions,
+    ignore = "the wizard fits and tunes for minutes in release, far longer unoptimised: \
+              tools/test.sh runs it with --release (cargo test --release --test e2e_commission)"
+)]
 fn the_supply_off_stops_the_wizard_naming_it() {
     stops_naming(
         ("supply_gauge_kpa = 450.0", "supply_gauge_kpa = 0.0"),

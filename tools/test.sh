@@ -29,9 +29,14 @@ export TPGD_REQUIRE_PYTHON_MCAP=1 TPGD_REQUIRE_LIVE_CLIENT=1
 cargo test --all-targets
 # --- release-only tests ----------------------------------------------------------------------------
 # Tests too slow unoptimised skip themselves in debug builds (`cfg_attr(debug_assertions, ignore)`,
-# saying so) and run here: the fitter's tolerance test on three hidden plants.
+# saying so) and run here: the fitter's tolerance test on three hidden plants, and the
+# commissioning wizard end to end.
 echo "== release-only tests: cargo test --release -p tpg-sim --test fit"
 cargo test --release -p tpg-sim --test fit
+# Issue 12's done-when: the hidden-plant gripper commissioned end to end by `tpgctl commission`,
+# and a reversed valve, swapped chamber sensors and the supply off each named by the wizard.
+echo "== release-only tests: cargo test --release --test e2e_commission"
+cargo test --release --test e2e_commission -- --nocapture
 # --- end release-only tests ------------------------------------------------------------------------
 echo "== cargo test --doc"
 cargo test --doc

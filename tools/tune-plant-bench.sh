@@ -5,7 +5,10 @@
 # side with the daemon's default gains, plus the validation pass rates and the wall time of each
 # tune (examples/tune_plant_bench.rs says exactly what is drawn).
 # Usage: tools/tune-plant-bench.sh [--budget small|rig] [--particles P --iterations I]
-#        [--plants N] [--validation-plants N]
+#        [--plants N] [--validation-plants N] [--fitted DIR]
+# --fitted DIR: the real fits of the wizard (plant-finger{0,1,2}.toml) instead of synthetic ones;
+# `E2E_COMMISSION_KEEP=DIR cargo test --release --test e2e_commission a_hidden -- --nocapture`
+# leaves them in DIR.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 echo "load before: $(uptime)"

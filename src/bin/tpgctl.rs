@@ -1131,7 +1131,7 @@ fn check(
     let results = match check_fingers(socket, &cfg, &fingers, &params) {
         Ok(r) => r,
         Err(CheckRunError::Rig {
-            source: LiveError::Client(e @ ClientError::Connect { .. }),
+            cause: LiveError::Client(e @ ClientError::Connect { .. }),
             ..
         }) => return Err(Failure::Unreachable(e.into())),
         Err(e) => return Err(Failure::Other(e.into())),

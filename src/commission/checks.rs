@@ -1062,14 +1062,16 @@ pub fn drive_program(valve_v: f64, max_s: f64, window_mm: (f64, f64), park_v: f6
 #[derive(Debug, thiserror::Error)]
 pub enum CheckRunError<E: std::error::Error + 'static> {
     /// An experiment could not be run.
-    #[error("finger {finger}: {what}: {source}")]
+    // `cause` is shown in the message and so is not the error's `source` (a chain printer would
+    // print it twice).
+    #[error("finger {finger}: {what}: {cause}")]
     Rig {
         /// Finger index.
         finger: usize,
         /// Which experiment.
         what: String,
         /// The rig's error.
-        source: E,
+        cause: E,
     },
     /// The finger is outside the window the checks need.
     #[error(
@@ -1212,10 +1214,10 @@ pub fn run_finger_check<R: CheckRig>(
     let t0 = rig.now_s();
     let rig_err = |what: &str| {
         let what = what.to_string();
-        move |source| CheckRunError::Rig {
+        move |cause| CheckRunError::Rig {
             finger: i,
             what,
-            source,
+            cause,
         }
     };
     let (smin, smax) = (
