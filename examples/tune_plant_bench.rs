@@ -187,19 +187,21 @@ fn main() -> anyhow::Result<()> {
             }
             None => None,
         };
-        let fit = real_fit.unwrap_or_else(|| fitted(
-            &plant,
-            &sensors,
-            &|k, v| {
-                let (rel, abs) = fit_error(k);
-                (rel * v.abs()).max(abs)
-            },
-            &mut |_, _, sd| {
-                Normal::new(0.0, sd)
-                    .map(|n| n.sample(&mut rng))
-                    .unwrap_or(0.0)
-            },
-        ));
+        let fit = real_fit.unwrap_or_else(|| {
+            fitted(
+                &plant,
+                &sensors,
+                &|k, v| {
+                    let (rel, abs) = fit_error(k);
+                    (rel * v.abs()).max(abs)
+                },
+                &mut |_, _, sd| {
+                    Normal::new(0.0, sd)
+                        .map(|n| n.sample(&mut rng))
+                        .unwrap_or(0.0)
+                },
+            )
+        });
         let a = tune_on_fitted(
             &base,
             &FittedEnsemble::new(&small, 1.0)?,

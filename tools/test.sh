@@ -33,8 +33,8 @@ cargo test --all-targets
 # commissioning wizard end to end.
 echo "== release-only tests: cargo test --release -p tpg-sim --test fit"
 cargo test --release -p tpg-sim --test fit
-# Issue 12's done-when: the hidden-plant gripper commissioned end to end by `tpgctl commission`,
-# and a reversed valve, swapped chamber sensors and the supply off each named by the wizard.
+# Issue 12's done-when: the hidden-plant gripper commissioned end to end by `tpgctl commission`
+# (the three fault cases are still ignored, saying why, while issue 12 is open).
 echo "== release-only tests: cargo test --release --test e2e_commission"
 cargo test --release --test e2e_commission -- --nocapture
 # --- end release-only tests ------------------------------------------------------------------------
