@@ -432,10 +432,9 @@ fn stops_naming(fault: (&str, &str), problem: &str) {
 }
 
 #[test]
-#[ignore = "issue 12 is open: after a failed homing the checks cannot yet diagnose the \
-            fault (swapped sensors and supply off leave the unhomed finger outside the soft \
-            limits' room, at -22 and 0 mm; a reversed valve's hold runs the finger away and the \
-            drives record nothing, read as no supply); run by hand: cargo test --release --test \
+#[ignore = "issue 12 is open: the wizard names the reversed valve sign, but the finger is not \
+            held afterwards (the default idle hold, with the valve reversed, runs it away: 13 mm \
+            in 1 s once the checks end); run by hand: cargo test --release --test \
             e2e_commission -- --ignored --nocapture"]
 fn a_reversed_valve_sign_stops_the_wizard_naming_it() {
     stops_naming(
@@ -448,11 +447,10 @@ fn a_reversed_valve_sign_stops_the_wizard_naming_it() {
 }
 
 #[test]
-#[ignore = "issue 12 is open: after a failed homing the checks cannot yet diagnose the \
-            fault (swapped sensors and supply off leave the unhomed finger outside the soft \
-            limits' room, at -22 and 0 mm; a reversed valve's hold runs the finger away and the \
-            drives record nothing, read as no supply); run by hand: cargo test --release --test \
-            e2e_commission -- --ignored --nocapture"]
+#[ignore = "issue 12 is open: after the failed homing the unhomed finger is outside the room \
+            the checks' drives need (at -22 mm with swapped sensors, 0 mm with the supply off), \
+            so the wizard names the homing fault, not its cause; run by hand: cargo test \
+            --release --test e2e_commission -- --ignored --nocapture"]
 fn swapped_chamber_sensors_stop_the_wizard_naming_them() {
     stops_naming(
         (
@@ -464,11 +462,10 @@ fn swapped_chamber_sensors_stop_the_wizard_naming_them() {
 }
 
 #[test]
-#[ignore = "issue 12 is open: after a failed homing the checks cannot yet diagnose the \
-            fault (swapped sensors and supply off leave the unhomed finger outside the soft \
-            limits' room, at -22 and 0 mm; a reversed valve's hold runs the finger away and the \
-            drives record nothing, read as no supply); run by hand: cargo test --release --test \
-            e2e_commission -- --ignored --nocapture"]
+#[ignore = "issue 12 is open: after the failed homing the unhomed finger is outside the room \
+            the checks' drives need (at -22 mm with swapped sensors, 0 mm with the supply off), \
+            so the wizard names the homing fault, not its cause; run by hand: cargo test \
+            --release --test e2e_commission -- --ignored --nocapture"]
 fn the_supply_off_stops_the_wizard_naming_it() {
     stops_naming(
         ("supply_gauge_kpa = 450.0", "supply_gauge_kpa = 0.0"),

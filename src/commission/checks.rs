@@ -300,6 +300,19 @@ pub enum CheckProblem {
         /// Why.
         reason: String,
     },
+    /// The sign drives ended before they recorded anything, so nothing can be concluded (not
+    /// even about the supply).
+    #[error(
+        "finger {finger}: the sign drives recorded nothing: the program ended `{end}` at once \
+         (the finger was moving, or at the edge of the drives' window, when they started): let it \
+         come to rest towards mid-stroke and run `tpgctl check` again"
+    )]
+    NoDriveRows {
+        /// Finger index.
+        finger: usize,
+        /// How the last drive's program ended.
+        end: String,
+    },
 }
 
 impl CheckProblem {
@@ -315,6 +328,7 @@ impl CheckProblem {
             Self::SensorsAmbiguous { .. } => "sensors_ambiguous",
             Self::NoSteadyTravel { .. } => "no_steady_travel",
             Self::NullNotFound { .. } => "null_not_found",
+            Self::NoDriveRows { .. } => "no_drive_rows",
         }
     }
 }
@@ -1253,6 +1267,7 @@ pub fn run_finger_check<R: CheckRig>(
     let down_v = CENTRE_V - p.drive_v;
     let w = p.window_half_mm;
     let mut rows: Vec<SampleRecord> = Vec::new();
+    let mut last_end = None;
     // Up by w, down by 2w, up by 2w, down by w: both directions cross the start at speed.
     for (k, (v, travel)) in [(up_v, w), (down_v, 2.0 * w), (up_v, 2.0 * w), (down_v, w)]
         .into_iter()
@@ -1266,8 +1281,21 @@ pub fn run_finger_check<R: CheckRig>(
             rows.extend(played.rows);
         }
         if played.end.is_some() {
+            last_end = played.end;
             break;
         }
+    }
+    if rows.is_empty() {
+        // Stats of no rows read as no pressure: say what happened instead.
+        out.problems.push(CheckProblem::NoDriveRows {
+            finger: i,
+            end: last_end
+                .map_or("before the second drive", |e| e.name())
+                .into(),
+        });
+        rig.finish().map_err(rig_err("ending the check"))?;
+        out.elapsed_s = rig.now_s() - t0;
+        return Ok(out);
     }
     let upper_stats = segment_stats(up_v, &rows);
     let lower_stats = segment_stats(down_v, &rows);

@@ -7,11 +7,18 @@ use std::time::{Duration, Instant};
 
 use super::apply::Reloader;
 use super::check_live;
-use super::checks::FingerCheck;
+use super::checks::{self, FingerCheck};
 use super::{Rig, StepFailure};
 use crate::config::Config;
 use crate::finger::FingerState;
 use crate::service::api::{self, ReloadReport, Reply, Request, StatusReport};
+
+/// The speed guard of the park after a cleared fault, mm/s: far above any piston speed, so that
+/// only the window ends it.
+const PARK_MAX_SPEED_MM_S: f64 = 10_000.0;
+
+/// How long a finger parked after a cleared fault is left to come to rest, ms.
+const PARK_SETTLE_MS: u64 = 500;
 
 /// How often the wizard polls `status` while it waits for the daemon.
 const POLL: Duration = Duration::from_millis(50);
@@ -182,11 +189,26 @@ impl Rig for LiveRig {
         self.call(&Request::Reset {
             finger: Some(finger),
         })
-        .map(drop)
         .map_err(|mut f| {
             f.finger = Some(finger);
             f
-        })
+        })?;
+        // The reset leaves the finger in its idle hold, whose loops run a finger with a reversed
+        // valve or swapped sensors away within milliseconds: park it open-loop at the closed
+        // centre at once, as the checks do between their drives. No speed guard worth the name
+        // (the park drives nothing; a guard would end it into that hold). A finger outside its
+        // soft limits (not homed) cannot be parked and stays in the hold; the checks then say
+        // why they cannot run.
+        let mut park =
+            checks::drive_program(checks::CENTRE_V, 0.001, (-1e6, 1e6), checks::CENTRE_V);
+        park.max_speed_mm_s = PARK_MAX_SPEED_MM_S;
+        let _ = self.call(&Request::Excite {
+            finger,
+            program: park,
+        });
+        // Let a finger that was moving come to rest before the checks read where it is.
+        std::thread::sleep(Duration::from_millis(PARK_SETTLE_MS));
+        Ok(())
     }
 
     fn hold(&mut self) -> Vec<String> {

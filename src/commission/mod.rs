@@ -146,7 +146,8 @@ pub trait Rig {
     fn check(&mut self, finger: usize, may_move: bool) -> Result<FingerCheck, StepFailure>;
     /// Runs the identification experiment on `finger`, recording to `out`; a one-line summary.
     fn identify(&mut self, finger: usize, out: &Path) -> Result<String, StepFailure>;
-    /// Clears `finger`'s latched fault (it then idles in its hold).
+    /// Clears `finger`'s latched fault and parks it open-loop at the closed centre where it can
+    /// (its hold would run a finger with a reversed valve away).
     fn clear_fault(&mut self, finger: usize) -> Result<(), StepFailure>;
     /// Makes sure no finger moves: every finger not already stopped is put in its hold (or
     /// stop reaction); one line per finger saying what it does now.

@@ -203,16 +203,24 @@ const TINY: Budget = Budget {
     validation_plants: 3,
 };
 
-#[test]
-fn gains_that_fail_validation_are_refused_with_the_reasons() {
-    let fitted = fixture();
+/// A base whose every candidate gets Kp >= 15 on ε with ρ∞ < 0.6 mm: far past the edge where
+/// ACRPPC limit-cycles on this valve (the tuner's default bounds document ~3).
+fn failing_bounds() -> Preset {
     let mut base = base();
-    // Every candidate gets Kp >= 15 on ε with ρ∞ < 0.6 mm: far past the edge where ACRPPC
-    // limit-cycles on this valve (the tuner's default bounds document ~3).
     let b = &mut base.tune.bounds.acrppc;
     b.insert("kp".into(), [15.0, 20.0]);
     b.insert("rho_inf_mm".into(), [0.5, 0.6]);
-    let finger = finger(&base);
+    base
+}
+
+#[test]
+fn gains_that_fail_validation_are_refused_with_the_reasons() {
+    let fitted = fixture();
+    let base = failing_bounds();
+    // The running gains are as bad (inside those bounds), so they cannot be kept instead.
+    let mut finger = finger(&base);
+    let names = ["kp".to_string(), "rho_inf_mm".to_string()];
+    finger.controller = tpg_sim::lab::tune::apply(&finger.controller, &names, &[15.0, 0.5]);
     let e = FittedEnsemble::new(&fitted, 1.0).unwrap();
     let options = PlantTuneOptions {
         budget: TINY,
@@ -224,6 +232,7 @@ fn gains_that_fail_validation_are_refused_with_the_reasons() {
         "{:?}",
         outcome.validation
     );
+    assert!(outcome.rejected_tuned.is_none());
     let err = outcome.fragment("plant.toml").err().unwrap();
     assert!(matches!(err, PlantTuneError::Refused { .. }), "{err}");
     let text = err.to_string();
@@ -239,6 +248,38 @@ fn gains_that_fail_validation_are_refused_with_the_reasons() {
         "{text}"
     );
     assert!(outcome.accept().is_err());
+}
+
+#[test]
+fn tuned_gains_that_fail_validation_give_way_to_running_gains_that_pass() {
+    let fitted = fixture();
+    let base = failing_bounds();
+    // The daemon's default gains, outside those bounds, pass on this plant's ensemble.
+    let finger = finger(&base);
+    let e = FittedEnsemble::new(&fitted, 1.0).unwrap();
+    let options = PlantTuneOptions {
+        budget: TINY,
+        ..PlantTuneOptions::default()
+    };
+    let outcome = tune_on_fitted(&base, &e, &finger, &options, &|_| {}).unwrap();
+    let rejected = outcome
+        .rejected_tuned
+        .as_ref()
+        .expect("the searched gains must have failed validation");
+    assert!(rejected.pass_rate() < 0.9, "{rejected:?}");
+    assert!(
+        outcome.validation.pass_rate() >= 0.9,
+        "{:?}",
+        outcome.validation
+    );
+    assert_eq!(outcome.proposed, finger.controller);
+    outcome.accept().unwrap();
+    assert!(outcome.changes().unwrap().is_empty());
+    let text = outcome.fragment("plant.toml").unwrap();
+    assert!(
+        text.contains("the current gains are kept"),
+        "the fragment's header says why: {text}"
+    );
 }
 
 #[test]

@@ -637,6 +637,9 @@ pub struct PlantTuneOutcome {
     pub tune: TuneResult,
     /// The proposed gains on the validation plants.
     pub validation: Validation,
+    /// When the searched gains failed validation and the current ones passed: the searched
+    /// gains' validation (`proposed` is then the current controller).
+    pub rejected_tuned: Option<Validation>,
     /// Current and proposed gains on the fitted plant.
     pub prediction: Prediction,
     /// The budget spent.
@@ -738,7 +741,24 @@ pub fn tune_on_fitted(
         options.validation_seed,
         b.validation_plants,
     )?;
-    let validation = validate_gains(&preset, &entry, &held_out, options.validation_seed)?;
+    let mut validation = validate_gains(&preset, &entry, &held_out, options.validation_seed)?;
+    let mut proposed = proposed;
+    let mut rejected_tuned = None;
+    // Never propose gains that validate worse than the running ones: tuned gains below
+    // `min_pass` give way to the current gains when those pass on the same plants (the fragment
+    // then changes no gain). Only when both fail is the finger refused.
+    if validation.pass_rate() < options.min_pass && proposed != finger.controller {
+        let current = ControllerEntry {
+            params: finger.controller.clone(),
+            ..preset.controllers[0].clone()
+        };
+        let kept = validate_gains(&preset, &current, &held_out, options.validation_seed)?;
+        if kept.pass_rate() >= options.min_pass {
+            rejected_tuned = Some(validation);
+            validation = kept;
+            proposed = finger.controller.clone();
+        }
+    }
     let prediction = predict(
         &preset,
         &[("current", &finger.controller), ("proposed", &proposed)],
@@ -749,6 +769,7 @@ pub fn tune_on_fitted(
         proposed,
         tune,
         validation,
+        rejected_tuned,
         prediction,
         budget: b,
         seed: options.seed,
@@ -888,6 +909,18 @@ impl PlantTuneOutcome {
         );
         if v.passed() < v.plants.len() {
             s.push_str(&format!("Validation failures: {}.\n", v.reasons(4)));
+        }
+        if let Some(r) = &self.rejected_tuned {
+            s.push_str(&format!(
+                "The searched gains passed on only {} of {} of those plants ({:.0} %, below \
+                 --min-pass {}: {}), the current gains on {}: the current gains are kept.\n",
+                r.passed(),
+                r.plants.len(),
+                r.pass_rate() * 100.0,
+                self.min_pass,
+                r.reasons(3),
+                v.passed()
+            ));
         }
         for (name, _) in &self.prediction.scenarios {
             let (Some(a), Some(b)) = (
