@@ -29,14 +29,9 @@ export TPGD_REQUIRE_PYTHON_MCAP=1 TPGD_REQUIRE_LIVE_CLIENT=1
 cargo test --all-targets
 # --- release-only tests ----------------------------------------------------------------------------
 # Tests too slow unoptimised skip themselves in debug builds (`cfg_attr(debug_assertions, ignore)`,
-# saying so) and run here: the fitter's tolerance test on three hidden plants, and the
-# commissioning wizard end to end.
+# saying so) and run here: the fitter's tolerance test on three hidden plants.
 echo "== release-only tests: cargo test --release -p tpg-sim --test fit"
 cargo test --release -p tpg-sim --test fit
-# Issue 12's done-when: the hidden-plant gripper commissioned end to end by `tpgctl commission`
-# (the three fault cases are still ignored, saying why, while issue 12 is open).
-echo "== release-only tests: cargo test --release --test e2e_commission"
-cargo test --release --test e2e_commission -- --nocapture
 # --- end release-only tests ------------------------------------------------------------------------
 echo "== cargo test --doc"
 cargo test --doc

@@ -7,7 +7,7 @@
 # Usage: tools/tune-plant-bench.sh [--budget small|rig] [--particles P --iterations I]
 #        [--plants N] [--validation-plants N] [--fitted DIR]
 # --fitted DIR: the real fits of the wizard (plant-finger{0,1,2}.toml) instead of synthetic ones;
-# `E2E_COMMISSION_KEEP=DIR cargo test --release --test e2e_commission a_hidden -- --nocapture`
+# `E2E_COMMISSION_KEEP=DIR cargo test --release --test e2e_commission a_hidden -- --ignored --nocapture`
 # leaves them in DIR.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -25,26 +25,6 @@ const POLL_MS: u64 = 5;
 /// last piece).
 const RECORD_EXTRA_S: f64 = 0.4;
 
-/// How long a drive that ended early keeps recording before the recording is cut, ms: the
-/// daemon writes a recording's rows out every 100 ms (`tpgctl record`), so this is one flush
-/// and a margin.
-const RECORD_TAIL_MS: u64 = 250;
-
-/// A `record` reply other than the recording's summary is an error.
-fn check_record_reply(reply: Reply) -> Result<(), LiveError> {
-    match reply {
-        Reply::Record(_) => Ok(()),
-        Reply::Error(e) => Err(LiveError::Refused {
-            what: "record",
-            message: e.message,
-        }),
-        other => Err(LiveError::Unexpected {
-            what: "record",
-            detail: format!("{other:?}"),
-        }),
-    }
-}
-
 /// Why a daemon experiment failed.
 #[derive(Debug, thiserror::Error)]
 pub enum LiveError {
@@ -151,29 +131,23 @@ impl LiveRig {
     ) -> Result<Played, LiveError> {
         let socket = self.socket.clone();
         let i = self.finger;
-        // The rows arrive in a buffer shared with the recording task, so that a drive that ends
-        // early (by travel) stops its recording then instead of waiting it out parked: on a
-        // finger whose null is not the closed centre the park creeps (14 mm/s on a 700 kPa
-        // finger with its null at 4.7 V), and a full recording's wait ran it into the window.
-        let text = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
         let record = tokio::spawn({
             let socket = socket.clone();
-            let text = text.clone();
             async move {
-                api::call_streaming(
+                let mut text = String::new();
+                let reply = api::call_streaming(
                     &socket,
                     &Request::Record {
                         seconds: max_s + RECORD_EXTRA_S,
                         format: crate::service::recorder::RecordFormat::Csv,
                     },
                     |piece| {
-                        if let Ok(mut t) = text.lock() {
-                            t.push_str(&String::from_utf8_lossy(piece));
-                        }
+                        text.push_str(&String::from_utf8_lossy(piece));
                         Ok(())
                     },
                 )
-                .await
+                .await;
+                (reply, text)
             }
         });
         // Let the recording start before the drive.
@@ -182,14 +156,12 @@ impl LiveRig {
         let id = excite(&socket, i, drive_program(v, max_s, window, park_v)).await?;
         let start = Instant::now();
         let mut end = None;
-        let mut early = false;
         loop {
             tokio::time::sleep(Duration::from_millis(POLL_MS)).await;
             let (x, program) = finger_status(&socket, i).await?;
             if let Some((pid, Some(e))) = program {
                 if pid == id {
                     end = Some(e);
-                    early = true;
                     break;
                 }
             }
@@ -201,7 +173,6 @@ impl LiveRig {
                     drive_program(park_v, 0.001, (-1e6, 1e6), park_v),
                 )
                 .await?;
-                early = true;
                 break;
             }
             if start.elapsed().as_secs_f64() >= max_s {
@@ -209,26 +180,21 @@ impl LiveRig {
                 break;
             }
         }
-        if early {
-            // The drive's last rows reach the recording within one flush; then it is cut.
-            tokio::time::sleep(Duration::from_millis(RECORD_TAIL_MS)).await;
-            record.abort();
-            // A cut recording ends with a JoinError (cancelled); anything else is the reply.
-            if let Ok(reply) = record.await {
-                check_record_reply(reply?)?;
+        let (reply, text) = record.await.map_err(|e| LiveError::Record(e.to_string()))?;
+        match reply? {
+            Reply::Record(_) => {}
+            Reply::Error(e) => {
+                return Err(LiveError::Refused {
+                    what: "record",
+                    message: e.message,
+                })
             }
-        } else {
-            let reply = record.await.map_err(|e| LiveError::Record(e.to_string()))?;
-            check_record_reply(reply?)?;
-        }
-        let mut text = text
-            .lock()
-            .map_err(|_| LiveError::Record("the recording's buffer was poisoned".into()))?
-            .clone();
-        // A cut recording may end inside a row.
-        match text.rfind('\n') {
-            Some(k) => text.truncate(k + 1),
-            None => text.clear(),
+            other => {
+                return Err(LiveError::Unexpected {
+                    what: "record",
+                    detail: format!("{other:?}"),
+                })
+            }
         }
         let rows = crate::sim::record::read_csv(text.as_bytes())
             .map_err(|e| LiveError::Record(e.to_string()))?;
