@@ -226,18 +226,28 @@ fn the_cli_refuses_failing_gains_and_writes_a_fragment_for_passing_ones() {
     assert!(preset.contains("kp = [15.0, 20.0]"));
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, preset).unwrap();
-    fails_with(
-        tpg_sim()
-            .args(["tune", "--plant"])
-            .arg(fixture())
-            .arg("--preset")
-            .arg(&bad)
-            .args(tiny)
-            .arg("--out")
-            .arg(&out),
-        "refusing to write a config fragment for finger 1",
+    // Every searched candidate fails validation; the running (default) gains pass, so they are
+    // kept: a fragment that changes no gain and says why. (Both failing is refused:
+    // crates/tpg-sim/tests/plant_tune.rs.)
+    let kept = tpg_sim()
+        .args(["tune", "--plant"])
+        .arg(fixture())
+        .arg("--preset")
+        .arg(&bad)
+        .args(tiny)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        kept.status.success(),
+        "{}",
+        String::from_utf8_lossy(&kept.stderr)
     );
-    assert!(!out.exists(), "a refused fragment was written");
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert!(text.contains("the current gains are kept"), "{text}");
+    assert!(!text.contains("kp ="), "a gain changed: {text}");
+    std::fs::remove_file(&out).unwrap();
 
     let plots = dir.path().join("plots");
     let run = tpg_sim()
