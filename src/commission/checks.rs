@@ -1471,6 +1471,50 @@ mod tests {
         a.problems.iter().map(CheckProblem::name).collect()
     }
 
+    /// A rig whose every drive ends at once by the speed guard, recording nothing (a finger
+    /// still moving when the checks begin).
+    struct EndsAtOnce {
+        finished: bool,
+    }
+
+    impl CheckRig for EndsAtOnce {
+        type Error = std::io::Error;
+        fn position_mm(&mut self, _settle_s: f64) -> Result<f64, Self::Error> {
+            Ok(37.5)
+        }
+        fn drive(
+            &mut self,
+            _valve_v: f64,
+            _max_s: f64,
+            _travel_mm: f64,
+            _window_mm: (f64, f64),
+            _park_v: f64,
+        ) -> Result<Played, Self::Error> {
+            Ok(Played {
+                rows: Vec::new(),
+                end: Some(ProgramEnd::Speed),
+            })
+        }
+        fn finish(&mut self) -> Result<(), Self::Error> {
+            self.finished = true;
+            Ok(())
+        }
+        fn now_s(&mut self) -> f64 {
+            0.0
+        }
+    }
+
+    #[test]
+    fn drives_that_record_nothing_are_named_so_not_as_no_supply() {
+        let facts = FingerFacts::from_config(0, &crate::finger::FingerConfig::default());
+        let mut rig = EndsAtOnce { finished: false };
+        let c = run_finger_check(&mut rig, &facts, &CheckParams::default()).unwrap();
+        let found: Vec<&str> = c.problems.iter().map(CheckProblem::name).collect();
+        assert_eq!(found, ["no_drive_rows"], "{c}");
+        assert!(c.to_string().contains("program ended `speed`"), "{c}");
+        assert!(rig.finished, "the check must end the finger's program");
+    }
+
     #[test]
     fn the_decision_names_each_sign_and_refuses_without_margin() {
         let p = CheckParams::default();
