@@ -10,7 +10,7 @@ use tpg_control::finger::FingerConfig;
 use tpg_sim::fitted::FittedPlant;
 use tpg_sim::lab::plant_tune::{
     fitted_plants, residual_spread, tune_on_fitted, Budget, FittedEnsemble, PlantTuneError,
-    PlantTuneOptions,
+    PlantTuneOptions, PlantTuneOutcome,
 };
 use tpg_sim::lab::{Preset, DEFAULT_PRESET_DIR};
 
@@ -213,6 +213,16 @@ fn failing_bounds() -> Preset {
     base
 }
 
+/// `finger` tuned on `fitted` with the [`TINY`] budget and the default options.
+fn tune_tiny(fitted: &FittedPlant, base: &Preset, finger: &FingerConfig) -> PlantTuneOutcome {
+    let e = FittedEnsemble::new(fitted, 1.0).unwrap();
+    let options = PlantTuneOptions {
+        budget: TINY,
+        ..PlantTuneOptions::default()
+    };
+    tune_on_fitted(base, &e, finger, &options, &|_| {}).unwrap()
+}
+
 #[test]
 fn gains_that_fail_validation_are_refused_with_the_reasons() {
     let fitted = fixture();
@@ -221,12 +231,7 @@ fn gains_that_fail_validation_are_refused_with_the_reasons() {
     let mut finger = finger(&base);
     let names = ["kp".to_string(), "rho_inf_mm".to_string()];
     finger.controller = tpg_sim::lab::tune::apply(&finger.controller, &names, &[15.0, 0.5]);
-    let e = FittedEnsemble::new(&fitted, 1.0).unwrap();
-    let options = PlantTuneOptions {
-        budget: TINY,
-        ..PlantTuneOptions::default()
-    };
-    let outcome = tune_on_fitted(&base, &e, &finger, &options, &|_| {}).unwrap();
+    let outcome = tune_tiny(&fitted, &base, &finger);
     assert!(
         outcome.validation.pass_rate() < 0.9,
         "{:?}",
@@ -256,12 +261,7 @@ fn tuned_gains_that_fail_validation_give_way_to_running_gains_that_pass() {
     let base = failing_bounds();
     // The daemon's default gains, outside those bounds, pass on this plant's ensemble.
     let finger = finger(&base);
-    let e = FittedEnsemble::new(&fitted, 1.0).unwrap();
-    let options = PlantTuneOptions {
-        budget: TINY,
-        ..PlantTuneOptions::default()
-    };
-    let outcome = tune_on_fitted(&base, &e, &finger, &options, &|_| {}).unwrap();
+    let outcome = tune_tiny(&fitted, &base, &finger);
     let rejected = outcome
         .rejected_tuned
         .as_ref()

@@ -723,15 +723,15 @@ pub fn tune_on_fitted(
         .zip(read(&finger.controller, &names))
         .map(|(v, was)| if v == was { v } else { round_sig(v, 6) })
         .collect();
-    let proposed = apply(&tune.entry.params, &names, &rounded);
+    let mut proposed = apply(&tune.entry.params, &names, &rounded);
     proposed
         .validate(preset.period_s())
         .map_err(|e| LabError::Finger {
             path: format!("finger[{}].controller (tuned)", options.finger),
             source: e.under("controller").into(),
         })?;
-    let entry = ControllerEntry {
-        params: proposed.clone(),
+    let entry_of = |params: &ControllerParams| ControllerEntry {
+        params: params.clone(),
         ..preset.controllers[0].clone()
     };
     let held_out = fitted_plants(
@@ -741,18 +741,23 @@ pub fn tune_on_fitted(
         options.validation_seed,
         b.validation_plants,
     )?;
-    let mut validation = validate_gains(&preset, &entry, &held_out, options.validation_seed)?;
-    let mut proposed = proposed;
+    let mut validation = validate_gains(
+        &preset,
+        &entry_of(&proposed),
+        &held_out,
+        options.validation_seed,
+    )?;
     let mut rejected_tuned = None;
     // Never propose gains that validate worse than the running ones: tuned gains below
     // `min_pass` give way to the current gains when those pass on the same plants (the fragment
     // then changes no gain). Only when both fail is the finger refused.
     if validation.pass_rate() < options.min_pass && proposed != finger.controller {
-        let current = ControllerEntry {
-            params: finger.controller.clone(),
-            ..preset.controllers[0].clone()
-        };
-        let kept = validate_gains(&preset, &current, &held_out, options.validation_seed)?;
+        let kept = validate_gains(
+            &preset,
+            &entry_of(&finger.controller),
+            &held_out,
+            options.validation_seed,
+        )?;
         if kept.pass_rate() >= options.min_pass {
             rejected_tuned = Some(validation);
             validation = kept;
